@@ -1,0 +1,3 @@
+from kneeaan.cli import main
+
+main()

@@ -1,0 +1,60 @@
+"""Shared base for settings models and the cross-cutting timing settings.
+
+Each component owns its own frozen settings model (``MpcSettings`` in ``kneeaan.mpc``,
+``SimulatorSettings`` in ``kneeaan.hardware.sim`` ...); all derive from ``FrozenModel`` so a
+typo in a file fails at load with the field named, not at minute 20 of a session.
+"""
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from kneeaan.errors import ConfigError
+
+
+class FrozenModel(BaseModel):
+    """Immutable pydantic model that rejects unknown fields."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+class Timing(FrozenModel):
+    """Rates of the control loop and the EMG stream."""
+
+    control_rate_hz: float = Field(500.0, gt=0, description="control loop rate, Hz")
+    emg_rate_hz: float = Field(2048.0, gt=0, description="EMG sampling rate, Hz")
+
+    @property
+    def dt_s(self) -> float:
+        """Control period, s."""
+        return 1.0 / self.control_rate_hz
+
+
+def format_validation_error(err: ValidationError, source: str) -> str:
+    """Render a pydantic ``ValidationError`` as one line naming source, field and problem.
+
+    Parameters
+    ----------
+    err : pydantic.ValidationError
+        The error to render.
+    source : str
+        Where the data came from (a file path, ``"--option"``, ...).
+    """
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(root)"
+        given = e.get("input")
+        given_txt = "" if isinstance(given, dict) else f" (got {given!r})"
+        parts.append(f"{loc}: {e['msg']}{given_txt}")
+    return f"{source}: " + "; ".join(parts)
+
+
+def validate(model: type[BaseModel], data: object, source: str):
+    """Validate ``data`` into ``model``; raise ``ConfigError`` with a one-line message."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, source)) from None
+
+
+#: Human involvement conditions (paper §"Experimental Results"): relaxed, extension assist,
+#: extension resist, flexion assist, flexion resist.
+CONDITIONS = ("R", "EA", "ER", "FA", "FR")

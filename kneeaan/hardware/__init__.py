@@ -1,0 +1,1 @@
+"""Backends: the simulator (default), HEBI actuators and Lab Streaming Layer EMG."""

@@ -1,0 +1,52 @@
+"""The dependency direction of DESIGN §2, checked by walking every module's imports."""
+
+import ast
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parents[1] / "kneeaan"
+
+CORE = {"model", "trajectory", "emg", "hte", "fla", "mpc", "units", "errors", "config"}
+FORBIDDEN_IN_CORE = {"kneeaan.storage", "kneeaan.hardware", "kneeaan.cli", "kneeaan.control",
+                     "kneeaan.session", "kneeaan.calibration", "kneeaan.study",
+                     "kneeaan.report", "typer", "rich", "h5py", "matplotlib"}
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+    return names
+
+
+def _modules():
+    for path in PKG.rglob("*.py"):
+        rel = path.relative_to(PKG).with_suffix("")
+        yield ".".join(rel.parts), path
+
+
+def _hits(imported: set[str], forbidden: set[str]) -> set[str]:
+    return {i for i in imported for f in forbidden if i == f or i.startswith(f + ".")}
+
+
+def test_core_imports_no_io_or_upper_layers():
+    for name, path in _modules():
+        if name.split(".")[0] in CORE:
+            assert not _hits(_imports(path), FORBIDDEN_IN_CORE), (name, path)
+
+
+def test_nothing_imports_cli():
+    for name, path in _modules():
+        if not name.startswith("cli") and name != "__main__":
+            assert not _hits(_imports(path), {"kneeaan.cli"}), name
+
+
+def test_hardware_and_control_do_not_import_orchestration():
+    upper = {"kneeaan.session", "kneeaan.calibration", "kneeaan.study", "kneeaan.report",
+             "kneeaan.cli", "typer", "rich"}
+    for name, path in _modules():
+        if name.split(".")[0] in {"hardware", "control", "identification"}:
+            assert not _hits(_imports(path), upper), name
