@@ -23,9 +23,7 @@ app = typer.Typer(
 )
 
 # One module per command group; each defines ``register(app)``.
-_COMMAND_MODULES = (
-    "kneeaan.cli.subject",
-    "kneeaan.cli.simulate",
+_COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
