@@ -46,7 +46,8 @@ def test_rk4_fourth_order_convergence():
 def test_static_equilibrium_and_period():
     th = static_equilibrium(5.0, 0.0, S1)
     assert S1.gravity_torque * math.sin(th) == pytest.approx(5.0)
-    assert S1.natural_period_s == pytest.approx(2 * math.pi * math.sqrt(S1.inertia / S1.gravity_torque))
+    expected = 2 * math.pi * math.sqrt(S1.inertia / S1.gravity_torque)
+    assert S1.natural_period_s == pytest.approx(expected)
     with pytest.raises(ConfigError):
         static_equilibrium(100.0, 0.0, S1)
 
