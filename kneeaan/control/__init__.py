@@ -1,0 +1,1 @@
+"""The control side: per-tick law, safety supervisor, real-time process."""
