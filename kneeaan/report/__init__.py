@@ -1,0 +1,1 @@
+"""Session reports: metrics (pure), figures (matplotlib) and the HTML report."""
