@@ -13,6 +13,7 @@ UNITS = MappingProxyType(
         "theta_ddot": "rad/s^2",
         "theta_ref": "rad",
         "theta_dot_ref": "rad/s",
+        "ref_phase": "1",
         "tau_e": "N*m",
         "tau_e_measured": "N*m",
         "tau_h": "N*m",
