@@ -79,3 +79,17 @@ def test_session_metrics_rejects_incomplete_logs():
     del ctl["mu_s"]
     with pytest.raises(DataError, match="mu_s"):
         session_metrics(ctl)
+
+
+def test_cycle_profile_mean_and_sd():
+    from kneeaan.report.cycles import cycle_profile
+
+    rate, f = 500.0, 0.25
+    t = np.arange(int(3.5 * rate / f)) / rate  # 3.5 cycles: the half cycle is left out
+    phase = np.mod(t * f, 1.0)
+    cycle = np.floor(t * f)
+    values = np.sin(2 * np.pi * phase) + cycle  # cycles offset by 0, 1, 2
+    prof = cycle_profile(values, phase, n_bins=50)
+    assert prof.n_cycles == 3
+    np.testing.assert_allclose(prof.mean, np.sin(2 * np.pi * prof.phase) + 1.0, atol=0.07)
+    np.testing.assert_allclose(prof.sd, np.std([0, 1, 2]), atol=5e-3)
