@@ -1,0 +1,91 @@
+"""What one controlled session runs: a sequence of trial segments.
+
+A calibration, a protocol step or a plain ``kneeaan session`` is a ``SessionPlan``: segments
+of (label, duration, reference, condition) run back to back by the real-time loop. Each
+segment boundary restarts the reference clock (``law.set_reference``), sets the simulated
+person's behaviour (``backend.set_condition``) and is logged as a ``trial-end`` /
+``trial-start`` event whose message :func:`segment_message` formats and
+:func:`parse_segment_message` reads back.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator
+
+from kneeaan.config import CONDITIONS, FrozenModel
+from kneeaan.errors import check_option
+from kneeaan.trajectory import SinusoidReference
+
+
+class Segment(FrozenModel):
+    """One trial of a session.
+
+    Attributes
+    ----------
+    label : str
+        Name logged with the trial boundaries (``"R"``, ``"exo-0.25Hz"``...).
+    duration_s : float
+        Length of the trial, s (> 0).
+    reference : SinusoidReference
+        Reference followed during the trial; its clock restarts at the trial's start.
+    condition : str
+        Human involvement condition (one of ``CONDITIONS``): drives the simulated person;
+        on hardware it is the instruction shown and the label logged.
+    """
+
+    label: str = Field(min_length=1, max_length=60, pattern=r"^[^\s=]+$")
+    duration_s: float = Field(gt=0, description="trial length, s")
+    reference: SinusoidReference = SinusoidReference()
+    condition: str = "R"
+
+    @field_validator("condition")
+    @classmethod
+    def _known_condition(cls, value: str) -> str:
+        check_option("condition", value, CONDITIONS)
+        return value
+
+
+class SessionPlan(FrozenModel):
+    """The segments one session runs, in order (at least one)."""
+
+    segments: tuple[Segment, ...] = Field(min_length=1)
+
+    @classmethod
+    def single(cls, condition: str, duration_s: float,
+               reference: SinusoidReference | None = None, label: str | None = None):
+        """A one-trial plan (what ``kneeaan session`` runs)."""
+        return cls(segments=(Segment(label=label or condition, duration_s=duration_s,
+                                     reference=reference or SinusoidReference(),
+                                     condition=condition),))
+
+    @property
+    def duration_s(self) -> float:
+        """Total planned length, s (safe-stop ramp not included)."""
+        return float(sum(s.duration_s for s in self.segments))
+
+    def boundary_ticks(self, rate_hz: float) -> list[int]:
+        """Tick index at which each segment starts, plus the end of the plan (len n+1)."""
+        ticks = [0]
+        for seg in self.segments:
+            ticks.append(ticks[-1] + max(1, round(seg.duration_s * rate_hz)))
+        return ticks
+
+
+def segment_message(segment: Segment) -> str:
+    """The message of a segment's ``trial-start``/``trial-end`` event.
+
+    ``label=<label> condition=<C> frequency_hz=<f> duration_s=<d>``, space separated
+    ``key=value`` pairs (labels hold no spaces or ``=``).
+    """
+    return (f"label={segment.label} condition={segment.condition} "
+            f"frequency_hz={segment.reference.frequency_hz:g} "
+            f"duration_s={segment.duration_s:g}")
+
+
+def parse_segment_message(message: str) -> dict[str, str | float]:
+    """Read a trial event message back into ``{label, condition, frequency_hz, duration_s}``."""
+    fields: dict[str, str | float] = {}
+    for part in message.split():
+        key, _, value = part.partition("=")
+        fields[key] = float(value) if key in ("frequency_hz", "duration_s") else value
+    return fields
