@@ -1,0 +1,410 @@
+"""Subject and device profiles: who is in the exoskeleton and what has been calibrated.
+
+Profiles are frozen pydantic models (``extra="forbid"``, ``schema_version``) stored as TOML
+by :mod:`kneeaan.storage.profile_store`. A calibration is never lost: ``with_limb``,
+``with_hte`` and ``with_exo`` return a new profile whose ``history`` holds the calibration
+it replaced. Units follow :mod:`kneeaan.units` (N·m, kg·m², N·m·s/rad, s, Hz).
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Annotated, Literal, get_args
+
+from pydantic import AfterValidator, AwareDatetime, Field, FiniteFloat, model_validator
+
+from kneeaan import __version__
+from kneeaan.config import FrozenModel
+from kneeaan.errors import NotCalibratedError, check_option
+from kneeaan.model import KneeParams
+from kneeaan.storage.paths import validate_name
+
+SCHEMA_VERSION = 1
+
+Sex = Literal["female", "male", "other", "unspecified"]
+Mode = Literal["aan", "passive", "assist", "safety", "pd"]
+Preset = Literal["safe", "paper"]
+CalibrationKind = Literal["exo", "limb", "hte"]
+Source = Literal["identified", "ground-truth"]
+
+SEXES: tuple[str, ...] = get_args(Sex)
+MODES: tuple[str, ...] = get_args(Mode)
+PRESETS: tuple[str, ...] = get_args(Preset)
+CALIBRATION_KINDS: tuple[str, ...] = get_args(CalibrationKind)
+
+#: Which calibrations each control mode needs before it may start (DESIGN §6).
+REQUIRED_CALIBRATIONS: dict[str, tuple[str, ...]] = {
+    "aan": ("exo", "limb", "hte"),
+    "assist": ("exo", "limb", "hte"),
+    "safety": ("exo", "limb", "hte"),
+    "passive": ("exo", "limb"),
+    "pd": (),
+}
+
+SubjectId = Annotated[str, AfterValidator(lambda v: validate_name(v, "subject ID"))]
+DeviceId = Annotated[str, AfterValidator(lambda v: validate_name(v, "device ID"))]
+NonNegative = Annotated[FiniteFloat, Field(ge=0)]
+Positive = Annotated[FiniteFloat, Field(gt=0)]
+UnitInterval = Annotated[FiniteFloat, Field(ge=0, le=1)]
+
+
+def utc_now() -> datetime:
+    """The current time as an aware UTC datetime."""
+    return datetime.now(UTC)
+
+
+class Provenance(FrozenModel):
+    """Where a calibration came from.
+
+    Parameters
+    ----------
+    source : {"identified", "ground-truth"}
+        ``identified`` from measured data; ``ground-truth`` copied from a simulator's
+        virtual subject or device (no fit behind it).
+    logs : tuple of str
+        Session logs the calibration was computed from.
+    date : datetime
+        When it was computed (aware, UTC by default).
+    software_version : str
+        ``kneeaan.__version__`` of the software that computed it.
+    extra : dict
+        Further statistics or settings (numbers, strings, booleans, lists of numbers).
+    """
+
+    source: Source
+    logs: tuple[str, ...] = ()
+    date: AwareDatetime = Field(default_factory=utc_now)
+    software_version: str = __version__
+    extra: dict[str, bool | int | float | str | tuple[float, ...]] = {}
+
+
+class KneeParamsRecord(FrozenModel):
+    """``KneeParams`` as stored in a profile (J kg·m², B N·m·s/rad, τg N·m).
+
+    A :class:`kneeaan.model.KneeParams` is accepted wherever this model is expected.
+    """
+
+    inertia: Positive
+    damping: NonNegative
+    gravity_torque: NonNegative
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_knee_params(cls, data):
+        return data.as_dict() if isinstance(data, KneeParams) else data
+
+    def knee_params(self) -> KneeParams:
+        """The parameters as the model's ``KneeParams``."""
+        return KneeParams(self.inertia, self.damping, self.gravity_torque)
+
+
+class FrequencyResidual(FrozenModel):
+    """RMS torque residual of an identification at one excitation frequency."""
+
+    frequency_hz: Positive
+    rms_nm: NonNegative
+
+
+class ExoCalibration(FrozenModel):
+    """Identified (or ground-truth) parameters of the exoskeleton alone.
+
+    Parameters
+    ----------
+    params : KneeParamsRecord
+        J, B, τg of the device.
+    rmse_nm : float or None
+        RMSE of the τe fit, N·m (None for ground truth).
+    residual_rms_nm : tuple of FrequencyResidual
+        RMS residual per excitation frequency, N·m.
+    condition_number : float or None
+        Condition number of the least-squares regressor matrix.
+    provenance : Provenance
+    """
+
+    params: KneeParamsRecord
+    rmse_nm: NonNegative | None = None
+    residual_rms_nm: tuple[FrequencyResidual, ...] = ()
+    condition_number: Annotated[FiniteFloat, Field(ge=1)] | None = None
+    provenance: Provenance
+
+    def knee_params(self) -> KneeParams:
+        """The device's ``KneeParams``."""
+        return self.params.knee_params()
+
+
+class LimbCalibration(FrozenModel):
+    """The subject's limb parameters (combined − exoskeleton, by superposition).
+
+    Parameters
+    ----------
+    inertia, damping, gravity_torque : float
+        The limb's J (kg·m²), B (N·m·s/rad) and τg (N·m).
+    combined : KneeParamsRecord or None
+        Parameters of exoskeleton + limb as identified together.
+    rmse_nm : float or None
+        RMSE of the combined τe fit, N·m (None for ground truth).
+    provenance : Provenance
+    """
+
+    inertia: Positive
+    damping: NonNegative
+    gravity_torque: NonNegative
+    combined: KneeParamsRecord | None = None
+    rmse_nm: NonNegative | None = None
+    provenance: Provenance
+
+    def knee_params(self) -> KneeParams:
+        """The limb's ``KneeParams``."""
+        return KneeParams(self.inertia, self.damping, self.gravity_torque)
+
+
+class HteCalibration(FrozenModel):
+    """Human torque estimation ``τ̂h = b0 + a1·e_ext + a2·e_flex`` (envelopes in mV).
+
+    Parameters
+    ----------
+    b0 : float
+        Offset, N·m.
+    a1, a2 : float
+        Extensor and flexor coefficients, N·m/mV.
+    lead_s : float
+        Lead k1 of the EMG over the torque, s (negative: the estimate lags).
+    rmse_nm, nrmse, accuracy, cv_rmse_nm : float or None
+        Fit statistics as the paper reports them (None for ground truth).
+    envelope_lowpass_hz : float
+        Cut-off of the envelope low-pass the coefficients were fitted with, Hz.
+    provenance : Provenance
+    """
+
+    b0: FiniteFloat
+    a1: FiniteFloat
+    a2: FiniteFloat
+    lead_s: Annotated[FiniteFloat, Field(ge=-1, le=1)] = 0.0
+    rmse_nm: NonNegative | None = None
+    nrmse: NonNegative | None = None
+    accuracy: Annotated[FiniteFloat, Field(le=1)] | None = None
+    cv_rmse_nm: NonNegative | None = None
+    envelope_lowpass_hz: Positive
+    provenance: Provenance
+
+
+_CALIBRATION_TYPES = {"exo": ExoCalibration, "limb": LimbCalibration, "hte": HteCalibration}
+
+
+class CalibrationRecord(FrozenModel):
+    """A calibration that was replaced, kept in a profile's ``history``."""
+
+    kind: CalibrationKind
+    replaced_at: AwareDatetime
+    value: ExoCalibration | LimbCalibration | HteCalibration
+
+    @model_validator(mode="after")
+    def _kind_matches_value(self):
+        expected = _CALIBRATION_TYPES[self.kind]
+        if not isinstance(self.value, expected):
+            raise ValueError(
+                f"history entry of kind {self.kind!r} holds a {type(self.value).__name__}, "
+                f"expected {expected.__name__}"
+            )
+        return self
+
+
+class ControllerPreferences(FrozenModel):
+    """The subject's controller settings (overridable per session).
+
+    Parameters
+    ----------
+    mode : {"aan", "passive", "assist", "safety", "pd"}
+    preset : {"safe", "paper"}
+        DESIGN §1.4.
+    p_a, p_s : float
+        Assistance and safety levels pA, pS in [0, 1].
+    r_th : float
+        Halting threshold R_th on μS in [0, 1].
+    adaptation : bool
+        Trajectory halting on/off.
+    torque_limit_nm : float or None
+        The subject's own |τe| limit, N·m (None: the device limit only).
+    """
+
+    mode: Mode = "aan"
+    preset: Preset = "safe"
+    p_a: UnitInterval = 0.5
+    p_s: UnitInterval = 1.0
+    r_th: UnitInterval = 0.8
+    adaptation: bool = False
+    torque_limit_nm: Positive | None = None
+
+
+def _pushed(history, kind: str, old, replaced_at: datetime | None):
+    if old is None:
+        return history
+    record = CalibrationRecord(kind=kind, replaced_at=replaced_at or utc_now(), value=old)
+    return (*history, record)
+
+
+class SubjectProfile(FrozenModel):
+    """Everything kneeaan keeps about one subject (``subjects/<ID>/profile.toml``).
+
+    Parameters
+    ----------
+    schema_version : 1
+    subject_id : str
+        1–64 letters, digits, ``-``, ``_`` (see :func:`kneeaan.storage.paths.validate_name`).
+    sex : {"female", "male", "other", "unspecified"}
+    age_years : float or None
+        1–120 years.
+    height_cm : float or None
+        50–250 cm.
+    weight_kg : float or None
+        10–300 kg.
+    created_at : datetime
+    virtual_subject : str or None
+        The simulator's virtual subject this profile describes (name or TOML file path);
+        None for a real person.
+    ground_truth : bool
+        True while a calibration holds the simulator's truth rather than identified values;
+        every session log made with the profile records it.
+    controller : ControllerPreferences
+    limb, hte : calibration or None
+    history : tuple of CalibrationRecord
+        Replaced limb and HTE calibrations, oldest first.
+    """
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    subject_id: SubjectId
+    sex: Sex = "unspecified"
+    age_years: Annotated[FiniteFloat, Field(ge=1, le=120)] | None = None
+    height_cm: Annotated[FiniteFloat, Field(ge=50, le=250)] | None = None
+    weight_kg: Annotated[FiniteFloat, Field(ge=10, le=300)] | None = None
+    created_at: AwareDatetime = Field(default_factory=utc_now)
+    virtual_subject: str | None = None
+    ground_truth: bool = False
+    controller: ControllerPreferences = ControllerPreferences()
+    limb: LimbCalibration | None = None
+    hte: HteCalibration | None = None
+    history: tuple[CalibrationRecord, ...] = ()
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.ground_truth and self.virtual_subject is None:
+            raise ValueError("ground_truth = true needs the virtual_subject it came from")
+        if self._holds_ground_truth() and not self.ground_truth:
+            raise ValueError("a calibration has source 'ground-truth' but ground_truth = false")
+        for record in self.history:
+            if record.kind == "exo":
+                raise ValueError("exo calibrations belong in the device profile's history")
+        return self
+
+    def _holds_ground_truth(self) -> bool:
+        return any(
+            c is not None and c.provenance.source == "ground-truth" for c in (self.limb, self.hte)
+        )
+
+    def _replace(self, **update) -> SubjectProfile:
+        data = {**dict(self), **update}
+        holds_truth = any(
+            c is not None and c.provenance.source == "ground-truth"
+            for c in (data["limb"], data["hte"])
+        )
+        data["ground_truth"] = holds_truth
+        return type(self)(**data)
+
+    def with_limb(
+        self, limb: LimbCalibration, *, replaced_at: datetime | None = None
+    ) -> SubjectProfile:
+        """A copy with a new limb calibration; the old one (if any) goes to ``history``."""
+        history = _pushed(self.history, "limb", self.limb, replaced_at)
+        return self._replace(limb=limb, history=history)
+
+    def with_hte(
+        self, hte: HteCalibration, *, replaced_at: datetime | None = None
+    ) -> SubjectProfile:
+        """A copy with a new HTE calibration; the old one (if any) goes to ``history``."""
+        history = _pushed(self.history, "hte", self.hte, replaced_at)
+        return self._replace(hte=hte, history=history)
+
+    def missing_calibrations(
+        self, mode: str, device: DeviceProfile | None = None
+    ) -> tuple[str, ...]:
+        """The calibrations ``mode`` needs that are not present.
+
+        Parameters
+        ----------
+        mode : str
+            One of :data:`MODES`.
+        device : DeviceProfile or None
+            The device profile; None counts as "exo" missing.
+
+        Returns
+        -------
+        tuple of str
+            Subset of ``("exo", "limb", "hte")`` in that order; empty when ready.
+        """
+        check_option("mode", mode, MODES)
+        present = {
+            "exo": device is not None and device.exo is not None,
+            "limb": self.limb is not None,
+            "hte": self.hte is not None,
+        }
+        return tuple(kind for kind in REQUIRED_CALIBRATIONS[mode] if not present[kind])
+
+    def require_calibrations(self, mode: str, device: DeviceProfile | None = None) -> None:
+        """Raise ``NotCalibratedError`` if ``mode`` needs a calibration that is missing."""
+        missing = self.missing_calibrations(mode, device)
+        if missing:
+            raise NotCalibratedError(
+                f"Subject {self.subject_id!r} cannot run mode {mode!r}: missing calibration "
+                f"{', '.join(missing)} (run `kneeaan calibrate {missing[0]}`"
+                + ("" if missing[0] == "exo" else f" --subject {self.subject_id}")
+                + ")."
+            )
+
+
+class DeviceProfile(FrozenModel):
+    """The exoskeleton's profile (``device/profile.toml``).
+
+    Parameters
+    ----------
+    schema_version : 1
+    device_id : str
+    exo : ExoCalibration or None
+    zero_offset_rad : float
+        Encoder reading at θ = 0 (shank hanging), rad.
+    direction : {1, -1}
+        Sign that maps the encoder to θ positive in extension.
+    torque_limit_nm : float
+        Hard |τe| limit of the device, N·m.
+    theta_bounds : (float, float)
+        Allowed joint range, rad.
+    history : tuple of CalibrationRecord
+        Replaced exoskeleton calibrations, oldest first.
+    """
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    device_id: DeviceId = "default"
+    exo: ExoCalibration | None = None
+    zero_offset_rad: FiniteFloat = 0.0
+    direction: Literal[1, -1] = 1
+    torque_limit_nm: Positive = 25.0
+    theta_bounds: tuple[FiniteFloat, FiniteFloat] = (0.0, 1.4)
+    history: tuple[CalibrationRecord, ...] = ()
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        low, high = self.theta_bounds
+        if not low < high:
+            raise ValueError(f"theta_bounds must be (low, high) with low < high, got {low, high}")
+        for record in self.history:
+            if record.kind != "exo":
+                raise ValueError(
+                    f"{record.kind} calibrations belong in a subject profile's history"
+                )
+        return self
+
+    def with_exo(
+        self, exo: ExoCalibration, *, replaced_at: datetime | None = None
+    ) -> DeviceProfile:
+        """A copy with a new exoskeleton calibration; the old one goes to ``history``."""
+        history = _pushed(self.history, "exo", self.exo, replaced_at)
+        return type(self)(**{**dict(self), "exo": exo, "history": history})
