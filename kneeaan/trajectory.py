@@ -55,3 +55,130 @@ class SinusoidReference(FrozenModel):
     def phase(self, t_s):
         """Position in the cycle in [0, 1): < 0.5 extension, ≥ 0.5 flexion."""
         return np.mod(np.asarray(t_s) * self.frequency_hz, 1.0)
+
+    def horizon(self, t_s: float, n_points: int, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """θr and θ̇r at ``t_s + j·dt_s``, j = 0..n_points−1.
+
+        Parameters
+        ----------
+        t_s : float
+            Start time on the reference's clock, s.
+        n_points : int
+            Number of samples (the MPC takes N + 1 angles).
+        dt_s : float
+            Spacing, s.
+
+        Returns
+        -------
+        theta_ref : ndarray, shape (n_points,)
+            rad.
+        theta_dot_ref : ndarray, shape (n_points,)
+            rad/s.
+        """
+        t = t_s + dt_s * np.arange(int(n_points))
+        return self.theta(t), self.theta_dot(t)
+
+
+class HaltingSettings(FrozenModel):
+    """Trajectory adaptation of the paper's Appendix (DESIGN §1.7).
+
+    Attributes
+    ----------
+    enabled : bool
+        Halt the reference while μS > R_th.
+    r_th : float
+        Human resistance threshold R_th on μS, in [0, 1].
+    """
+
+    enabled: bool = Field(False, description="halt while mu_s > r_th")
+    r_th: float = Field(0.5, ge=0.0, le=1.0, description="resistance threshold R_th")
+
+
+class HaltingReference:
+    """The reference over the MPC horizon, halted while μS > R_th (paper Appendix).
+
+    The reference keeps its own clock. While μS > R_th the clock stands still, θr stays at
+    the angle where it stopped and θ̇r = 0; when μS falls back to R_th or below the clock
+    runs on from the frozen phase, so θr continues without a jump (the Appendix's formula
+    with wall-clock time would jump by up to the full amplitude on release, DESIGN §1.7).
+    While halted, :attr:`theta_dot_fla` holds the velocity the reference would have had on
+    resuming: the FLA is fed that, not the zero θ̇r, which would keep μS latched high.
+
+    Parameters
+    ----------
+    reference : SinusoidReference
+    horizon_points : int
+        Samples of the horizon (N + 1 for the MPC's angles).
+    dt_s : float
+        Spacing of the horizon samples, s (the MPC interval).
+    settings : HaltingSettings, optional
+        Default: halting off (the reference follows its clock unconditionally).
+
+    Attributes
+    ----------
+    clock_s : float
+        The reference's own time, s.
+    halted : bool
+        Whether the last :meth:`advance` halted the reference.
+    theta_ref, theta_dot_ref, theta_dot_fla : ndarray, shape (horizon_points,)
+        θr (rad), θ̇r (rad/s) and the FLA's velocity input (rad/s) over the horizon,
+        overwritten by every :meth:`advance` (no allocation).
+    """
+
+    def __init__(self, reference: SinusoidReference, horizon_points: int, dt_s: float,
+                 settings: HaltingSettings | None = None):
+        self.reference = reference
+        self.settings = settings or HaltingSettings()
+        n = int(horizon_points)
+        self._offsets = dt_s * np.arange(n)
+        self._w = 2 * math.pi * reference.frequency_hz
+        self._arg = np.empty(n)
+        self.theta_ref = np.empty(n)
+        self.theta_dot_ref = np.empty(n)
+        self.theta_dot_fla = np.empty(n)
+        self.reset()
+
+    def reset(self, clock_s: float = 0.0) -> None:
+        """Restart at ``clock_s`` on the reference's clock, not halted."""
+        self.clock_s = float(clock_s)
+        self.halted = False
+        self._fill()
+
+    @property
+    def phase(self) -> float:
+        """Position in the reference cycle, [0, 1)."""
+        return (self.clock_s * self.reference.frequency_hz) % 1.0
+
+    def advance(self, dt_s: float, mu_s: float) -> bool:
+        """Move to the next tick given the last μS; return whether the reference is halted.
+
+        Parameters
+        ----------
+        dt_s : float
+            Time since the previous tick, s.
+        mu_s : float
+            Safety likelihood of the previous tick (the Appendix: μS at k decides θr(k+1)).
+        """
+        self.halted = self.settings.enabled and mu_s > self.settings.r_th
+        if not self.halted:
+            self.clock_s += dt_s
+        self._fill()
+        return self.halted
+
+    def _fill(self) -> None:
+        ref, w, arg = self.reference, self._w, self._arg
+        np.add(self._offsets, self.clock_s, out=arg)
+        np.multiply(arg, w, out=arg)
+        np.subtract(arg, math.pi, out=arg)
+        # θ̇ the reference has (or would have, on resuming) at each horizon sample
+        np.sin(arg, out=self.theta_dot_fla)
+        np.multiply(self.theta_dot_fla, -ref.amplitude_rad * w, out=self.theta_dot_fla)
+        if self.halted:
+            self.theta_ref.fill(ref.offset_rad + ref.amplitude_rad
+                                * math.cos(w * self.clock_s - math.pi))
+            self.theta_dot_ref.fill(0.0)
+        else:
+            np.cos(arg, out=self.theta_ref)
+            np.multiply(self.theta_ref, ref.amplitude_rad, out=self.theta_ref)
+            np.add(self.theta_ref, ref.offset_rad, out=self.theta_ref)
+            self.theta_dot_ref[:] = self.theta_dot_fla
