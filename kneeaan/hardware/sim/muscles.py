@@ -1,0 +1,149 @@
+"""Two antagonist muscle groups: drive → activation → electromechanical delay → torque.
+
+Channel 0 is the extensor (vastus medialis), channel 1 the flexor (biceps femoris). The
+neural drive ``u`` sets the (electrical) activation ``a`` through first-order dynamics
+with separate activation and deactivation time constants; the EMG shows ``a``; the torque
+follows ``a`` after the electromechanical delay, through the nonlinear relation
+``f(a) = (e^{A·a} − 1)/(e^A − 1)``, so a linear HTE fits only approximately.
+
+The EMG amplitude per unit activation is chosen so that a linear fit of envelope → torque
+over the subject's working range gives the subject's HTE gains ``a1``, ``a2``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from kneeaan.hardware.sim.subjects import MuscleParams, VirtualSubject
+
+
+def torque_fraction(activation, shape: float):
+    """``f(a) = (e^{A·a} − 1)/(e^A − 1)``: torque as a fraction of the maximum.
+
+    Parameters
+    ----------
+    activation : float or ndarray
+        Activation in [0, 1].
+    shape : float
+        Curvature A (< 0).
+    """
+    return np.expm1(shape * np.asarray(activation)) / math.expm1(shape)
+
+
+def activation_for_fraction(fraction, shape: float):
+    """Inverse of ``torque_fraction``: the activation giving ``fraction`` of the maximum."""
+    y = np.clip(np.asarray(fraction, dtype=float), 0.0, 1.0)
+    return np.log1p(y * math.expm1(shape)) / shape
+
+
+def linear_fit_slope(shape: float, max_activation: float, n: int = 401) -> float:
+    """Least-squares slope of ``f(a)`` against ``a`` over ``a ∈ [0, max_activation]``.
+
+    What a linear fit through (and with an offset for) the nonlinear relation gives when
+    the activations spread evenly over the working range; per unit activation.
+    """
+    a = np.linspace(0.0, max_activation, n)
+    f = torque_fraction(a, shape)
+    return float(np.polyfit(a, f, 1)[0])
+
+
+def emg_gains_mv(subject: VirtualSubject) -> np.ndarray:
+    """EMG envelope (mV, mean rectified) at full activation for the two channels.
+
+    Chosen so that ``torque ≈ a1·env0 + a2·env1`` in the least-squares sense over each
+    muscle's working range (up to the larger of the subject's assist and resist peaks).
+
+    Returns
+    -------
+    ndarray, shape (2,)
+        [extensor, flexor] gain, mV per unit activation.
+    """
+    m = subject.muscles
+    peak = max(subject.behaviour.assist_peak_torque_nm, subject.behaviour.resist_peak_torque_nm)
+    gains = []
+    for max_torque, hte_gain in (
+        (m.extensor_max_torque_nm, subject.hte.a1),
+        (m.flexor_max_torque_nm, -subject.hte.a2),
+    ):
+        working = float(activation_for_fraction(min(1.0, peak / max_torque), m.torque_shape))
+        slope_nm = max_torque * linear_fit_slope(m.torque_shape, max(working, 0.05))
+        gains.append(slope_nm / hte_gain)
+    return np.array(gains)
+
+
+class MuscleModel:
+    """State of the two muscles, stepped once per control tick.
+
+    Parameters
+    ----------
+    params : MuscleParams
+        Dynamics and capacity.
+    dt_s : float
+        Tick length, s.
+    """
+
+    def __init__(self, params: MuscleParams, dt_s: float) -> None:
+        self.params = params
+        self._dt = dt_s
+        self._max = np.array([params.extensor_max_torque_nm, params.flexor_max_torque_nm])
+        self._alpha_up = -math.expm1(-dt_s / params.activation_time_constant_s)
+        self._alpha_down = -math.expm1(-dt_s / params.deactivation_time_constant_s)
+        ext_rest = params.rest_activation
+        flex_rest_fraction = self._max[0] * torque_fraction(ext_rest, params.torque_shape)
+        flex_rest = float(
+            activation_for_fraction(flex_rest_fraction / self._max[1], params.torque_shape)
+        )
+        self.rest_drive = np.array([ext_rest, flex_rest])
+        self.activation = self.rest_drive.copy()
+        self._delay_ticks = int(round(params.electromechanical_delay_s / dt_s))
+        self._delay_line = np.tile(self.activation, (self._delay_ticks + 1, 1))
+        self._head = 0
+
+    @property
+    def delayed_activation(self) -> np.ndarray:
+        """Activation ``electromechanical_delay_s`` ago: what makes the torque now."""
+        return self._delay_line[(self._head + 1) % len(self._delay_line)]
+
+    @property
+    def tau_h(self) -> float:
+        """Net muscle torque at the knee now, N·m (positive = extension)."""
+        torques = self._max * torque_fraction(self.delayed_activation, self.params.torque_shape)
+        return float(torques[0] - torques[1])
+
+    def drives_for_torque(self, tau_intended_nm: float) -> np.ndarray:
+        """Neural drives [extensor, flexor] that aim for a net torque, with co-contraction.
+
+        The agonist's drive makes up for the antagonist's co-contraction torque; both are
+        limited to full activation (limited strength).
+        """
+        p = self.params
+        agonist = 0 if tau_intended_nm >= 0 else 1
+        antagonist = 1 - agonist
+        magnitude = abs(tau_intended_nm)
+        first_guess = float(
+            activation_for_fraction(magnitude / self._max[agonist], p.torque_shape)
+        )
+        drive = np.empty(2)
+        drive[antagonist] = max(self.rest_drive[antagonist], p.co_contraction * first_guess)
+        antagonist_torque = self._max[antagonist] * float(
+            torque_fraction(drive[antagonist], p.torque_shape)
+        )
+        drive[agonist] = max(
+            self.rest_drive[agonist],
+            float(
+                activation_for_fraction(
+                    (magnitude + antagonist_torque) / self._max[agonist], p.torque_shape
+                )
+            ),
+        )
+        return drive
+
+    def step(self, drive: np.ndarray) -> None:
+        """Advance the activation dynamics by one tick toward ``drive`` (each in [0, 1])."""
+        a = self.activation
+        alpha = np.where(drive > a, self._alpha_up, self._alpha_down)
+        self.activation = a + alpha * (np.clip(drive, 0.0, 1.0) - a)
+        self._head = (self._head + 1) % len(self._delay_line)
+        self._delay_line[self._head] = self.activation

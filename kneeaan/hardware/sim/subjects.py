@@ -1,0 +1,230 @@
+"""Virtual subjects: the paper's three participants and user-defined ones from TOML.
+
+Demographics, limb parameters and HTE coefficients of ``paper-S1/S2/S3`` are the paper's
+(tables "Subjects' Information", "Human and Exoskeleton System Identified Parameters" and
+"Human Torque Estimation Parameters and Error"). Muscle strength, activation dynamics and
+behaviour are not in the paper: they are assumptions chosen to give human torques of the
+paper's size (τhr range 40.6 N·m over all conditions) and are marked as such here.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from kneeaan.config import FrozenModel, validate
+from kneeaan.errors import ConfigError
+from kneeaan.model import KneeParams
+
+
+class LimbParams(FrozenModel):
+    """The shank–foot of a person (superposed on the exoskeleton's).
+
+    Attributes
+    ----------
+    inertia : float
+        J, kg·m².
+    damping : float
+        B, N·m·s/rad.
+    gravity_torque : float
+        τg, N·m.
+    """
+
+    inertia: float = Field(gt=0)
+    damping: float = Field(ge=0)
+    gravity_torque: float = Field(ge=0)
+
+
+class HteTruth(FrozenModel):
+    """The HTE coefficients the virtual subject's EMG is scaled to reproduce.
+
+    ``τh ≈ b0 + a1·ch1 + a2·ch2`` with ch the EMG envelope in mV (band-pass 10–500 Hz,
+    rectify, 2 Hz low-pass).
+
+    Attributes
+    ----------
+    b0 : float
+        Offset, N·m (not imposed: it emerges from the noise floor; kept for comparison).
+    a1 : float
+        Extensor (vastus medialis, channel 0) gain, N·m/mV, > 0.
+    a2 : float
+        Flexor (biceps femoris, channel 1) gain, N·m/mV, < 0.
+    """
+
+    b0: float = 0.0
+    a1: float = Field(gt=0)
+    a2: float = Field(lt=0)
+
+
+class MuscleParams(FrozenModel):
+    """Activation dynamics and torque capacity of the two muscle groups (assumed values).
+
+    Attributes
+    ----------
+    activation_time_constant_s, deactivation_time_constant_s : float
+        First-order activation dynamics from neural drive to (electrical) activation, s.
+    electromechanical_delay_s : float
+        Delay from activation (what the EMG shows) to torque, s: the EMG leads the torque.
+    torque_shape : float
+        Curvature A of the activation–torque relation ``f(a) = (e^{A·a} − 1)/(e^A − 1)``
+        (Lloyd & Besier); −3 < A < 0, more negative = more nonlinear.
+    extensor_max_torque_nm, flexor_max_torque_nm : float
+        Torque at full activation, N·m.
+    co_contraction : float
+        Fraction of the agonist's drive that reaches the antagonist.
+    rest_activation : float
+        Resting tone of the extensor; the flexor's tone balances it (zero net torque).
+    """
+
+    activation_time_constant_s: float = Field(0.015, gt=0)
+    deactivation_time_constant_s: float = Field(0.05, gt=0)
+    electromechanical_delay_s: float = Field(0.05, ge=0, le=0.2)
+    torque_shape: float = Field(-2.0, gt=-3.0, lt=0.0)
+    extensor_max_torque_nm: float = Field(45.0, gt=0)
+    flexor_max_torque_nm: float = Field(32.0, gt=0)
+    co_contraction: float = Field(0.15, ge=0, lt=1)
+    rest_activation: float = Field(0.01, ge=0, lt=0.2)
+
+
+class BehaviourParams(FrozenModel):
+    """How the virtual person reacts to the monitor and to the motion (assumed values).
+
+    Attributes
+    ----------
+    reaction_time_s : float
+        Visual reaction time to the reference shown on the monitor, s.
+    proprioceptive_delay_s : float
+        Delay with which the person feels the leg's motion, s.
+    assist_peak_torque_nm, resist_peak_torque_nm : float
+        Torque the person aims for when assisting / resisting, N·m.
+    rise_time_s : float
+        Time to ramp from zero to the peak torque (rate limit), s.
+    velocity_scale_rad_s : float
+        Velocity (seen or felt) at which the effort reaches 76 % (tanh(1)) of its peak.
+    position_gain_per_s : float
+        How strongly an assisting person corrects the leg toward where the reference is,
+        1/s (desired velocity = seen velocity + gain × position error).
+    effort_variability : float
+        Relative RMS of a slow random fluctuation of the effort (people are not constant).
+    variability_time_constant_s : float
+        Correlation time of that fluctuation, s.
+    """
+
+    reaction_time_s: float = Field(0.2, ge=0.05, le=0.5)
+    proprioceptive_delay_s: float = Field(0.05, ge=0.0, le=0.2)
+    assist_peak_torque_nm: float = Field(12.0, ge=0)
+    resist_peak_torque_nm: float = Field(16.0, ge=0)
+    rise_time_s: float = Field(0.25, gt=0)
+    velocity_scale_rad_s: float = Field(0.25, gt=0)
+    position_gain_per_s: float = Field(2.0, ge=0)
+    effort_variability: float = Field(0.1, ge=0, le=0.5)
+    variability_time_constant_s: float = Field(1.0, gt=0)
+
+
+class VirtualSubject(FrozenModel):
+    """A simulated person: demographics, limb, HTE truth, muscles, behaviour.
+
+    Attributes
+    ----------
+    name : str
+        Identifier (letters, digits, ``.``, ``_``, ``-``).
+    sex : {"male", "female", "other"}
+    age_years, height_cm, weight_kg : float
+    limb : LimbParams
+    hte : HteTruth
+    muscles : MuscleParams
+    behaviour : BehaviourParams
+    """
+
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+    sex: Literal["male", "female", "other"]
+    age_years: float = Field(gt=0, lt=130)
+    height_cm: float = Field(gt=50, lt=250)
+    weight_kg: float = Field(gt=10, lt=300)
+    limb: LimbParams
+    hte: HteTruth
+    muscles: MuscleParams = MuscleParams()
+    behaviour: BehaviourParams = BehaviourParams()
+
+    def limb_params(self) -> KneeParams:
+        """The limb's parameters as ``KneeParams`` (add ``PAPER_EXO`` for the plant)."""
+        return KneeParams(self.limb.inertia, self.limb.damping, self.limb.gravity_torque)
+
+
+def _paper_subject(name, sex, age, height, weight, limb, hte, muscles, behaviour):
+    return VirtualSubject(
+        name=name,
+        sex=sex,
+        age_years=age,
+        height_cm=height,
+        weight_kg=weight,
+        limb=LimbParams(inertia=limb[0], damping=limb[1], gravity_torque=limb[2]),
+        hte=HteTruth(b0=hte[0], a1=hte[1], a2=hte[2]),
+        muscles=MuscleParams(extensor_max_torque_nm=muscles[0], flexor_max_torque_nm=muscles[1]),
+        behaviour=BehaviourParams(
+            reaction_time_s=behaviour[0],
+            assist_peak_torque_nm=behaviour[1],
+            resist_peak_torque_nm=behaviour[2],
+        ),
+    )
+
+
+# Paper tables: (sex, age, height cm, weight kg), limb (J, B, τg), HTE (b0, a1, a2).
+# Assumed: muscle capacity (extensor, flexor N·m, ~0.55 and ~0.4 N·m per kg of body mass)
+# and behaviour (reaction time s, assist and resist peak torque N·m).
+_PAPER = {
+    "paper-S1": _paper_subject(
+        "paper-S1", "male", 27, 188, 85, (0.4315, 0.1676, 14.256), (0.181, 206.2, -90.5),
+        (47.0, 34.0), (0.18, 13.0, 18.0),
+    ),
+    "paper-S2": _paper_subject(
+        "paper-S2", "female", 22, 155, 53, (0.1927, 0.1534, 7.5008), (0.127, 163.8, -110.1),
+        (29.0, 21.0), (0.20, 10.0, 13.0),
+    ),
+    "paper-S3": _paper_subject(
+        "paper-S3", "male", 27, 179, 65, (0.3060, 0.1575, 10.595), (0.204, 181.7, -132.8),
+        (36.0, 26.0), (0.22, 11.0, 15.0),
+    ),
+}
+
+#: Names of the built-in virtual subjects.
+VIRTUAL_SUBJECTS: tuple[str, ...] = tuple(_PAPER)
+
+
+def load_virtual_subject(name_or_path: str | Path) -> VirtualSubject:
+    """Return a built-in virtual subject by name, or load one from a TOML file.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        ``paper-S1``, ``paper-S2``, ``paper-S3``, or the path of a TOML file holding the
+        fields of ``VirtualSubject`` (see ``subjects/virtual-example.toml``).
+
+    Raises
+    ------
+    ConfigError
+        Unknown name, unreadable file, bad TOML or an invalid field (one line naming the
+        file and the field).
+    """
+    key = str(name_or_path)
+    if key in _PAPER:
+        return _PAPER[key]
+    path = Path(key)
+    if path.suffix.lower() != ".toml" and not path.exists():
+        allowed = ", ".join(repr(n) for n in VIRTUAL_SUBJECTS)
+        raise ConfigError(
+            f"Invalid value for the 'virtual subject' parameter. Allowed values are "
+            f"{allowed} or a .toml file, but got {key!r} instead."
+        )
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read virtual subject file ({err.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: invalid TOML ({err})") from None
+    return validate(VirtualSubject, data, str(path))
