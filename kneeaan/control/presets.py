@@ -1,0 +1,107 @@
+"""The controller presets ``paper`` and ``safe`` (DESIGN §1.4).
+
+A preset is a named choice of the settings where the paper's controller and a safe one
+differ. ``LawConfig`` fills every such setting from its preset unless it is given
+explicitly, so a configuration always holds concrete values, and
+``describe_differences`` tells a log or report which of them depart from the preset.
+
+=======================  =====================  ==============================
+setting                  ``paper``              ``safe`` (default)
+=======================  =====================  ==============================
+``torque_reference``     ``"zero"``             ``"gravity"`` (τe − τg·sin θ)
+``human_torque_in_model`` True                  True
+``horizon_prediction``   ``"hold"``             ``"compensate"`` (lag-compensated)
+``soft_start_s``         0.0 (none)             1.0 s
+``adaptation``           False (no halting)     False
+=======================  =====================  ==============================
+"""
+
+from __future__ import annotations
+
+from types import MappingProxyType
+from typing import Literal
+
+from pydantic import Field
+
+from kneeaan.config import FrozenModel
+from kneeaan.hte import HorizonStrategy
+
+PresetName = Literal["paper", "safe"]
+PRESET_NAMES = ("paper", "safe")
+DEFAULT_PRESET = "safe"
+
+TorqueReference = Literal["zero", "gravity"]
+HorizonPrediction = HorizonStrategy
+
+
+class PresetSettings(FrozenModel):
+    """The settings a preset selects.
+
+    Attributes
+    ----------
+    torque_reference : {"zero", "gravity"}
+        What the MPC's torque cost is referenced to: 0 (the paper) or the gravity torque
+        τg·sin θ (safety mode then means "compliant, leg carried").
+    human_torque_in_model : bool
+        Whether τ̂h enters the MPC's prediction model (the paper) or only the FLA.
+    horizon_prediction : {"hold", "lead", "extrapolate", "compensate"}
+        How τ̂h is predicted over the horizon (``kneeaan.hte.HorizonSettings.strategy``): the
+        newest estimate held (the paper), or extrapolated over the estimate's lag to the
+        present and then held (``compensate``, DESIGN §1.3), ...
+    soft_start_s : float
+        Duration of the start ramp from the torque measured at start to the law's torque, s
+        (0 = none).
+    adaptation : bool
+        Trajectory halting while μS > R_th (paper Appendix, DESIGN §1.7).
+    """
+
+    torque_reference: TorqueReference
+    human_torque_in_model: bool
+    horizon_prediction: HorizonPrediction
+    soft_start_s: float = Field(ge=0.0, le=10.0)
+    adaptation: bool
+
+
+PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
+    {
+        "paper": PresetSettings(
+            torque_reference="zero",
+            human_torque_in_model=True,
+            horizon_prediction="hold",
+            soft_start_s=0.0,
+            adaptation=False,
+        ),
+        "safe": PresetSettings(
+            torque_reference="gravity",
+            human_torque_in_model=True,
+            horizon_prediction="compensate",
+            soft_start_s=1.0,
+            adaptation=False,
+        ),
+    }
+)
+
+#: Names of the settings a preset selects (fields of ``PresetSettings``).
+PRESET_FIELDS = tuple(PresetSettings.model_fields)
+
+
+def describe_differences(cfg) -> dict[str, dict[str, object]]:
+    """Settings of a law configuration that differ from its preset.
+
+    Parameters
+    ----------
+    cfg : LawConfig
+        Any object with a ``preset`` attribute and the attributes of ``PRESET_FIELDS``.
+
+    Returns
+    -------
+    dict
+        ``{setting: {"preset": value the preset selects, "value": value in cfg}}`` for each
+        differing setting; empty when cfg follows its preset exactly.
+    """
+    chosen = PRESETS[cfg.preset]
+    return {
+        name: {"preset": getattr(chosen, name), "value": getattr(cfg, name)}
+        for name in PRESET_FIELDS
+        if getattr(cfg, name) != getattr(chosen, name)
+    }
