@@ -1,0 +1,330 @@
+"""EMG envelope and signal checks: against scipy, measured responses and real recordings."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from kneeaan.emg import (
+    HTE_BLOCKING,
+    EnvelopeFilter,
+    EnvelopeSettings,
+    EnvelopeWarning,
+    SignalCheckSettings,
+    SignalFault,
+    SignalMonitor,
+    causal_delay,
+    check_window,
+    control_rate_envelope,
+    design_envelope,
+    envelope,
+    hold_at,
+)
+from kneeaan.errors import DataError
+
+FS = 2048.0
+REAL = Path(__file__).parent / "data" / "elderly-emg" / "knee_extension_S02_S14_S18_S19.npz"
+
+
+def _emg_like(n, rng, fs=FS):
+    """Band-limited noise with a slowly varying amplitude, mV."""
+    carrier = signal.sosfilt(signal.butter(4, [20, 250], "bandpass", fs=fs, output="sos"),
+                             rng.standard_normal((n, 2)), axis=0)
+    t = np.arange(n) / fs
+    amp = 0.2 + 0.15 * np.column_stack([np.sin(2 * np.pi * 0.25 * t),
+                                        np.cos(2 * np.pi * 0.4 * t)])
+    return amp * carrier
+
+
+# ---------------------------------------------------------------- envelope, streaming
+
+
+def test_causal_envelope_is_scipy_chain_written_out():
+    rng = np.random.default_rng(0)
+    raw = _emg_like(6000, rng)
+    bp = signal.butter(4, [10, 500], btype="bandpass", fs=FS, output="sos")
+    lp = signal.butter(2, 2.0, btype="lowpass", fs=FS, output="sos")
+    expected = signal.sosfilt(lp, np.abs(signal.sosfilt(bp, raw, axis=0)), axis=0)
+    np.testing.assert_allclose(envelope(raw, FS, causal=True), expected, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_streaming_equals_one_shot_for_random_chunkings(seed):
+    rng = np.random.default_rng(seed)
+    raw = _emg_like(8000, rng)
+    settings = EnvelopeSettings(lowpass_hz=4.0, lowpass_order=3, notch_hz=50.0)
+    expected = envelope(raw, FS, causal=True, settings=settings)
+    filt = EnvelopeFilter(FS, 2, settings)
+    pieces, i = [], 0
+    while i < raw.shape[0]:
+        k = int(rng.choice([0, 0, 1, 3, 4, 5, 17, 200]))
+        pieces.append(filt.process(raw[i:i + k]))
+        if k:
+            np.testing.assert_array_equal(filt.latest, pieces[-1][-1])
+        i += k
+    got = np.vstack(pieces)
+    assert got.shape == expected.shape
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+
+
+def test_update_gives_the_control_rate_envelope():
+    """Tick by tick, update() returns what control_rate_envelope computes offline."""
+    rng = np.random.default_rng(4)
+    raw = _emg_like(4096, rng)
+    t_ctrl, env_ctrl = control_rate_envelope(raw, FS, 500.0)
+    filt = EnvelopeFilter(FS, 2)
+    sent = 0
+    for j, t in enumerate(t_ctrl):
+        upto = int(math.floor(t * FS + 1e-9)) + 1  # samples at or before the tick
+        latest = filt.update(raw[sent:upto])
+        sent = upto
+        np.testing.assert_allclose(latest, env_ctrl[j], rtol=0, atol=1e-12)
+    # ~4.1 samples per tick at 2048 Hz / 500 Hz
+    assert env_ctrl.shape == (t_ctrl.size, 2) and abs(raw.shape[0] / t_ctrl.size - 4.096) < 0.01
+
+
+def test_update_is_read_only_and_empty_chunk_keeps_value():
+    filt = EnvelopeFilter(FS, 2)
+    out = filt.update(np.ones((5, 2)))
+    before = out.copy()
+    filt.update(np.empty((0, 2)))
+    np.testing.assert_array_equal(out, before)
+    with pytest.raises(ValueError):
+        out[0] = 1.0
+    with pytest.raises(DataError, match="shape"):
+        filt.update(np.ones((4, 3)))
+
+
+def test_non_finite_chunk_gives_non_finite_value_then_recovers():
+    rng = np.random.default_rng(5)
+    raw = _emg_like(3000, rng)
+    filt = EnvelopeFilter(FS, 2)
+    filt.update(raw[:1000])
+    bad = raw[1000:1004].copy()
+    bad[2, 0] = np.nan
+    assert not np.isfinite(filt.update(bad)).all()
+    fresh = EnvelopeFilter(FS, 2)
+    np.testing.assert_allclose(filt.process(raw[1004:]), fresh.process(raw[1004:]), atol=1e-15)
+
+
+def test_hold_at_is_zero_order_hold():
+    t = np.array([0.0, 1.0, 2.0])
+    v = np.array([[1.0], [2.0], [3.0]])
+    np.testing.assert_array_equal(hold_at(t, v, [-0.5, 0.0, 0.5, 1.0, 5.0])[:, 0],
+                                  [0.0, 1.0, 1.0, 2.0, 3.0])
+
+
+# ---------------------------------------------------------------- measured responses
+
+
+def _gain(sos_apply, f_hz, fs, cycles=40):
+    """Steady-state amplitude ratio of a sinusoid at f_hz through ``sos_apply``."""
+    n_settle = int(fs * 0.5)
+    n = n_settle + int(round(cycles / f_hz * fs))
+    t = np.arange(n) / fs
+    y = sos_apply(np.sin(2 * np.pi * f_hz * t))[n_settle:]
+    tt = t[n_settle:]
+    c, s = np.cos(2 * np.pi * f_hz * tt), np.sin(2 * np.pi * f_hz * tt)
+    return 2 * math.hypot(y @ c, y @ s) / tt.size
+
+
+def _crossing(freqs, gains, level=1 / math.sqrt(2)):
+    """Frequency where ``gains`` crosses ``level`` (log-linear interpolation)."""
+    g = np.asarray(gains) - level
+    i = int(np.nonzero(np.sign(g[:-1]) != np.sign(g[1:]))[0][0])
+    f0, f1 = math.log(freqs[i]), math.log(freqs[i + 1])
+    return math.exp(f0 + (f1 - f0) * g[i] / (g[i] - g[i + 1]))
+
+
+@pytest.mark.parametrize("zero_phase", [False, True])
+def test_bandpass_minus_3db_points_within_5_percent(zero_phase):
+    settings = EnvelopeSettings()
+    design = design_envelope(settings, FS, zero_phase=zero_phase)
+    run = ((lambda x: signal.sosfiltfilt(design.bandpass_sos, x)) if zero_phase
+           else (lambda x: signal.sosfilt(design.bandpass_sos, x)))
+    low_f = np.geomspace(6, 16, 14)
+    high_f = np.geomspace(380, 700, 14)
+    f_low = _crossing(low_f, [_gain(run, f, FS) for f in low_f])
+    f_high = _crossing(high_f, [_gain(run, f, FS) for f in high_f])
+    assert abs(f_low / settings.bandpass_low_hz - 1) < 0.05, f_low
+    assert abs(f_high / settings.bandpass_high_hz - 1) < 0.05, f_high
+
+
+def _modulation_gain(env_of, fm, fs=FS, carrier_hz=120.0, depth=0.5):
+    """Gain of the envelope chain for amplitude modulation at fm (end to end)."""
+    cycles = max(6, int(math.ceil(3 * fm)))
+    n_settle = int(2.0 * fs)
+    n = n_settle + int(round(cycles / fm * fs))
+    t = np.arange(n) / fs
+    raw = (1 + depth * np.sin(2 * np.pi * fm * t)) * np.sin(2 * np.pi * carrier_hz * t)
+    y = env_of(raw)[n_settle:]
+    tt = t[n_settle:]
+    c, s = np.cos(2 * np.pi * fm * tt), np.sin(2 * np.pi * fm * tt)
+    ripple = 2 * math.hypot(y @ c, y @ s) / tt.size
+    return ripple / (depth * 2 / math.pi)  # rectified carrier mean is 2/π of its amplitude
+
+
+@pytest.mark.parametrize("causal", [True, False])
+@pytest.mark.parametrize("cutoff", [2.0, 5.0])
+def test_envelope_lowpass_minus_3db_within_5_percent(causal, cutoff):
+    settings = EnvelopeSettings(lowpass_hz=cutoff)
+
+    def env_of(x):
+        if causal:  # through the streaming filter, as the loop runs it
+            filt = EnvelopeFilter(FS, 1, settings)
+            return np.vstack([filt.process(x[i:i + 4, None]) for i in range(0, x.size, 4)])[:, 0]
+        return envelope(x, FS, settings=settings)
+
+    freqs = cutoff * np.geomspace(0.7, 1.4, 10)
+    f3 = _crossing(freqs, [_modulation_gain(env_of, f) for f in freqs])
+    assert abs(f3 / cutoff - 1) < 0.05, f3
+
+
+def test_upper_edge_clipped_below_nyquist_with_warning():
+    with pytest.warns(EnvelopeWarning, match="clipped"):
+        design = design_envelope(EnvelopeSettings(), 900.0)
+    assert design.bandpass_edges_hz[1] == pytest.approx(0.9 * 450.0)
+    with pytest.warns(EnvelopeWarning):
+        env = envelope(np.random.default_rng(0).standard_normal(2000), 900.0)
+    assert np.isfinite(env).all()
+
+
+def test_bad_settings_rejected():
+    with pytest.raises(ValueError, match="bandpass_high_hz"):
+        EnvelopeSettings(bandpass_low_hz=100, bandpass_high_hz=50)
+    with pytest.raises(ValueError):
+        EnvelopeSettings(lowpass_hz=-1)
+    with pytest.raises(DataError, match="no band"):
+        with pytest.warns(EnvelopeWarning):
+            design_envelope(EnvelopeSettings(bandpass_low_hz=300), 500.0)
+
+
+def test_group_delay_matches_theory_and_measurement():
+    delay = causal_delay(EnvelopeSettings(), FS)
+    # 2nd-order Butterworth low-pass: DC group delay √2/(2π·fc)
+    assert delay.lowpass_s == pytest.approx(math.sqrt(2) / (2 * math.pi * 2.0), rel=0.02)
+    assert 0 < delay.bandpass_s < 0.005
+    assert delay.total_s == pytest.approx(delay.bandpass_s + delay.lowpass_s)
+    assert causal_delay(EnvelopeSettings(lowpass_order=4), FS).lowpass_s == pytest.approx(
+        0.21, abs=0.01)  # DESIGN §1.3: ~0.21 s for 4th order
+    # measured: causal vs zero-phase envelope of slowly modulated noise
+    rng = np.random.default_rng(7)
+    n = int(40 * FS)
+    t = np.arange(n) / FS
+    amp = 1 + 0.8 * np.sin(2 * np.pi * 0.3 * t) * np.sin(2 * np.pi * 0.07 * t)
+    raw = amp * rng.standard_normal(n)
+    causal = envelope(raw, FS, causal=True)[int(5 * FS):]
+    zero = envelope(raw, FS)[int(5 * FS):]
+    lags = np.arange(0, int(0.3 * FS))
+    err = [np.mean((causal[lag:] - zero[:zero.size - lag]) ** 2) for lag in lags[::4]]
+    measured = lags[::4][int(np.argmin(err))] / FS
+    assert measured == pytest.approx(delay.total_s, abs=0.01)
+
+
+# ---------------------------------------------------------------- signal checks
+
+
+def test_check_window_verdicts():
+    rng = np.random.default_rng(8)
+    clean = _emg_like(512, rng)
+    verdict = check_window(clean, FS)
+    assert verdict.faults == SignalFault.NONE and verdict.hte_usable
+    assert all(v.ok for v in verdict.channels)
+
+    flat = clean.copy()
+    flat[:, 1] = 0.013
+    v = check_window(flat, FS)
+    assert v.channels[0].faults == SignalFault.NONE
+    assert v.channels[1].faults == SignalFault.FLAT and not v.hte_usable
+
+    clipped = clean.copy()
+    level = 0.4 * np.abs(clipped[:, 0]).max()
+    clipped[:, 0] = np.clip(clipped[:, 0], -level, level)
+    v = check_window(clipped, FS)
+    assert v.channels[0].faults == SignalFault.SATURATED and v.channels[0].saturated_fraction > 0.01
+    v = check_window(clean, FS, SignalCheckSettings(saturation_mv=0.9 * np.abs(clean).max()))
+    assert v.channels[0].faults & SignalFault.SATURATED or v.channels[1].faults & \
+        SignalFault.SATURATED
+
+    nan = clean.copy()
+    nan[100, 0] = np.inf
+    v = check_window(nan, FS)
+    assert v.channels[0].faults == SignalFault.NONFINITE and v.channels[1].ok
+
+    t = np.arange(512) / FS
+    hum = clean + 1.0 * np.sin(2 * np.pi * 50 * t + 0.3)[:, None]
+    v = check_window(hum, FS)
+    assert all(ch.faults == SignalFault.MAINS for ch in v.channels)
+    assert v.hte_usable  # mains is a quality warning, not an HTE stop
+    assert all(ch.mains_fraction > 0.9 for ch in v.channels)
+    assert all(ch.mains_fraction < 0.1 for ch in check_window(clean, FS).channels)
+
+
+def test_monitor_streams_the_same_verdicts_and_reacts_in_time():
+    rng = np.random.default_rng(9)
+    settings = SignalCheckSettings()
+    mon = SignalMonitor(FS, 2, settings)
+    raw = _emg_like(int(3 * FS), rng)
+    raw[int(2 * FS):, 1] = 0.0  # lead off on the flexor at 2 s
+    first_flat = None
+    for tick in range(1500):
+        t = tick * 0.002
+        a, b = int(math.floor(t * FS)), int(math.floor((t + 0.002) * FS))
+        status = mon.update(raw[a:b], t)
+        if tick < 990:
+            assert status == 0, (tick, SignalFault(status))
+        if status & SignalFault.FLAT and first_flat is None:
+            first_flat = t
+    # flat detected within window + check interval after the dropout
+    assert first_flat is not None
+    assert 2.0 < first_flat <= 2.0 + settings.window_s + settings.check_interval_s + 0.004
+    verdict = mon.verdict()
+    assert verdict.channels[1].faults == SignalFault.FLAT and verdict.channels[0].ok
+    offline = check_window(raw[b - mon._n:b], FS, settings)  # the same window, offline
+    assert offline.channels[1].ptp_mv == pytest.approx(verdict.channels[1].ptp_mv, abs=1e-3)
+
+
+def test_monitor_nonfinite_immediately_and_stale_after_limit():
+    rng = np.random.default_rng(10)
+    mon = SignalMonitor(FS, 2)
+    raw = _emg_like(4096, rng)
+    for i in range(0, 2048, 4):
+        assert mon.update(raw[i:i + 4], i / FS) == 0
+    bad = raw[2048:2052].copy()
+    bad[1, 0] = np.nan
+    status = mon.update(bad, 1.0)
+    assert status & SignalFault.NONFINITE and mon.channel_faults(1) == SignalFault.NONE
+    assert SignalFault(status) & HTE_BLOCKING
+    # no samples: stale after 50 ms, not before
+    assert not mon.update(np.empty((0, 2)), 1.04) & SignalFault.STALE
+    assert mon.update(np.empty((0, 2)), 1.06) & SignalFault.STALE
+    assert mon.update(np.empty((0, 2)), 1.061, stale=True) & SignalFault.STALE
+    # the non-finite sample leaves the window after window_s of clean samples
+    t = 1.062
+    for i in range(2052, 4096, 4):
+        status = mon.update(raw[i:i + 4], t)
+        t += 4 / FS
+    assert status == 0
+
+
+# ---------------------------------------------------------------- real recordings
+
+
+def test_real_emg_envelope_behaves():
+    """Envelope of real EMG (2000 Hz): clean by the checks, follows the force's steps."""
+    data = np.load(REAL)
+    for subject in ("S02", "S14", "S18", "S19"):
+        raw = data[f"{subject}_emg_vl_bf"].astype(float) * 1e-3  # µV as recorded → mV
+        force = data[f"{subject}_force_vl"].astype(float)
+        for start in range(0, raw.shape[0] - 500, 2000):
+            assert check_window(raw[start:start + 500], 2000.0).hte_usable, (subject, start)
+        env = envelope(raw, 2000.0, causal=True)
+        assert np.isfinite(env).all()
+        assert env.min() > -0.05 * env.max()  # rectified: (almost) never negative
+        # the agonist's envelope follows the force (r = 0.85..0.96 on these subjects)
+        assert np.corrcoef(env[:, 0], force)[0, 1] > 0.8, subject
+        hi = force > np.percentile(force, 75)
+        lo = force < np.percentile(force, 10)
+        assert env[hi, 0].mean() > 1.5 * env[lo, 0].mean(), subject
