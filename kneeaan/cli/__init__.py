@@ -24,6 +24,7 @@ app = typer.Typer(
 
 # One module per command group; each defines ``register(app)``.
 _COMMAND_MODULES: tuple[str, ...] = (
+    "kneeaan.cli.simulate",
     "kneeaan.cli.subject",
     "kneeaan.cli.report",
 )
