@@ -14,6 +14,7 @@ it can never name a parent directory, an absolute path or a hidden file.
 from __future__ import annotations
 
 import re
+import threading
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -33,6 +34,9 @@ LABEL_RULE = "1-64 letters, digits, '.', '-' or '_', starting with a letter or d
 
 #: UTC timestamp format used in session and backup file names; sorts lexically by time.
 TIMESTAMP_FORMAT = "%Y%m%dT%H%M%S_%fZ"
+
+_moment_lock = threading.Lock()
+_last_moment: datetime | None = None
 
 
 def validate_name(value: object, what: str = "subject ID") -> str:
@@ -69,18 +73,22 @@ def utc_stamp(moment: datetime | None = None) -> str:
 
 
 def unique_stamped_path(directory: Path, make_name, moment: datetime | None = None) -> Path:
-    """A path ``directory / make_name(stamp)`` that does not exist yet.
+    """A path ``directory / make_name(stamp)`` that does not exist and was not issued before.
 
-    The stamp is the UTC time of ``moment`` (default now); while a file of that name exists
-    (two calls within the same microsecond), the moment advances by 1 µs, so names still
-    sort by time and never collide within one data root.
+    The stamp is the UTC time of ``moment`` (default now). Moments issued by this process
+    strictly increase (a clash within the same microsecond advances by 1 µs), and while a
+    file of that name exists the moment advances further, so names sort by time and never
+    collide.
     """
+    global _last_moment
     moment = datetime.now(UTC) if moment is None else moment.astimezone(UTC)
-    while True:
-        candidate = directory / make_name(utc_stamp(moment))
-        if not candidate.exists():
-            return candidate
-        moment += timedelta(microseconds=1)
+    with _moment_lock:
+        if _last_moment is not None and moment <= _last_moment:
+            moment = _last_moment + timedelta(microseconds=1)
+        while (directory / make_name(utc_stamp(moment))).exists():
+            moment += timedelta(microseconds=1)
+        _last_moment = moment
+    return directory / make_name(utc_stamp(moment))
 
 
 class DataRoot:
