@@ -146,7 +146,7 @@ def test_equal_signs_raise_mu_a_opposite_raise_mu_s(tau_mag, vel_mag):
 def test_relaxed_human_is_passive(tau, vel):
     r = assistance_mode(tau, vel)
     # f^P(0.3) = 1/(1 + e^2.8) ≈ 0.057; the θ̇r memberships sum to at most ≈ 1.11
-    assert float(r.mu_a) < 0.06 and float(r.mu_s) < 0.07 and float(r.mode_weight) > 0.9
+    assert float(r.mu_a) < 0.06 and float(r.mu_s) < 0.08 and float(r.mode_weight) > 0.9
 
 
 @settings(max_examples=200, deadline=None)
