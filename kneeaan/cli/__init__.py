@@ -27,6 +27,8 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "kneeaan.cli.simulate",
     "kneeaan.cli.subject",
     "kneeaan.cli.report",
+    "kneeaan.cli.devices",
+    "kneeaan.cli.emg_stream",
 )
 
 

@@ -1,0 +1,50 @@
+"""``kneeaan emg-stream``: publish a virtual subject's EMG as a real LSL stream."""
+
+from __future__ import annotations
+
+import typer
+
+from kneeaan.cli.common import emit_json, stderr_console
+from kneeaan.config import CONDITIONS
+from kneeaan.errors import check_option
+
+
+def emg_stream(
+    virtual_subject: str = typer.Option(..., "--virtual-subject",
+                                        help="Built-in name (paper-S1/S2/S3) or TOML file."),
+    condition: str = typer.Option("R", "--condition", help="R, EA, ER, FA or FR."),
+    duration: float = typer.Option(None, "--duration",
+                                   help="Stop after S seconds (default: until Ctrl-C)."),
+    name: str = typer.Option("kneeaan-emg", "--name", help="LSL stream name."),
+    seed: int = typer.Option(0, "--seed", help="Simulator seed."),
+    chunk: int = typer.Option(32, "--chunk", help="Samples per chunk (32 = 15.6 ms)."),
+    json_out: bool = typer.Option(False, "--json",
+                                  help="At the end print one JSON object (samples sent)."),
+) -> None:
+    """Stream the simulator's EMG over Lab Streaming Layer, paced in real time."""
+    from kneeaan.hardware.lsl.outlet import publish_simulated_emg
+    from kneeaan.hardware.sim import load_virtual_subject
+
+    check_option("condition", condition, CONDITIONS)
+    subject = load_virtual_subject(virtual_subject)
+    stderr_console.print(
+        f"streaming {subject.name} ({condition}) as LSL stream {name!r}, type EMG, 2 ch, "
+        f"mV; {'Ctrl-C to stop' if duration is None else f'{duration:g} s'}"
+    )
+    sent = [0]
+
+    def count(samples_sent: int, _stream_time_s: float) -> None:
+        sent[0] = samples_sent
+
+    try:
+        publish_simulated_emg(subject, condition, name=name, duration_s=duration, seed=seed,
+                              chunk_samples=chunk, on_chunk=count)
+    except KeyboardInterrupt:
+        stderr_console.print("stopped")
+    if json_out:
+        emit_json({"stream": name, "virtual_subject": subject.name, "condition": condition,
+                   "seed": seed, "samples_sent": sent[0]})
+
+
+def register(app: typer.Typer) -> None:
+    app.command("emg-stream")(emg_stream)
