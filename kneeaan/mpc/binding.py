@@ -1,0 +1,81 @@
+"""Raw ctypes binding of a casadi-generated function with preallocated buffers.
+
+The generated API (see the generated C): ``<name>_work(&sz_arg, &sz_res, &sz_iw, &sz_w)``
+gives the work sizes, ``<name>_incref()``/``<name>_checkout()`` a memory slot, and
+``<name>(arg, res, iw, w, mem)`` evaluates with ``arg``/``res`` arrays of pointers to dense
+double vectors, returning non-zero on failure. ``casadi.external`` adds ≈ 10 µs a call;
+this call costs well under a microsecond.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from kneeaan.errors import SolverError
+
+
+class CompiledFunction:
+    """A generated function loaded from ``library``, with its work vectors allocated once.
+
+    Parameters
+    ----------
+    library : Path
+        Shared library built from the generated C.
+    name : str
+        Name of the casadi Function in it.
+    """
+
+    def __init__(self, library: Path, name: str) -> None:
+        self._lib = ctypes.CDLL(str(library))
+        self.name = name
+        int_size = getattr(self._lib, f"{name}_casadi_int_size")()
+        int_type = {4: ctypes.c_int32, 8: ctypes.c_int64}.get(int_size)
+        if int_type is None:
+            raise SolverError(f"{library}: unsupported casadi_int size {int_size}")
+        sizes = [int_type() for _ in range(4)]
+        work = getattr(self._lib, f"{name}_work")
+        if work(*[ctypes.byref(s) for s in sizes]):
+            raise SolverError(f"{library}: {name}_work failed")
+        self.n_arg, self.n_res, n_iw, n_w = (int(s.value) for s in sizes)
+        self._n_in = int(getattr(self._lib, f"{name}_n_in")())
+        self._n_out = int(getattr(self._lib, f"{name}_n_out")())
+        self._iw = (int_type * max(n_iw, 1))()
+        self._w = (ctypes.c_double * max(n_w, 1))()
+        getattr(self._lib, f"{name}_incref")()
+        self._mem = int(getattr(self._lib, f"{name}_checkout")())
+        if self._mem < 0:
+            raise SolverError(f"{library}: no free memory slot in {name}")
+        self._fn = getattr(self._lib, name)
+        self._fn.restype = ctypes.c_int
+        self._fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+
+    @property
+    def n_in(self) -> int:
+        return self._n_in
+
+    @property
+    def n_out(self) -> int:
+        return self._n_out
+
+    def pointer_array(self, arrays: Sequence[np.ndarray], *, outputs: bool) -> ctypes.Array:
+        """An ``arg`` (or ``res``) array pointing at ``arrays`` (contiguous float64).
+
+        The caller keeps ``arrays`` alive for as long as it uses the pointer array.
+        """
+        count = self.n_res if outputs else self.n_arg
+        expected = self._n_out if outputs else self._n_in
+        if len(arrays) != expected:
+            raise SolverError(f"{self.name}: expected {expected} buffers, got {len(arrays)}")
+        for a in arrays:
+            if a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise SolverError(f"{self.name}: buffers must be contiguous float64")
+        pointers = [a.ctypes.data for a in arrays] + [None] * (count - len(arrays))
+        return (ctypes.c_void_p * count)(*pointers)
+
+    def call(self, arg: ctypes.Array, res: ctypes.Array) -> int:
+        """Evaluate; returns the generated function's status (0 = success)."""
+        return self._fn(arg, res, self._iw, self._w, self._mem)

@@ -1,0 +1,109 @@
+"""Generate C for the SQP step, compile it with the system C compiler, cache the library.
+
+The cache key hashes the generated C source (which is the problem's structure), the
+structure's description, the casadi version, the compiler's identity and flags and, for
+``-march=native``, the CPU model. Libraries live in ``$KNEEAAN_CACHE_DIR``, else
+``~/.cache/kneeaan/mpc``; a build goes to a temporary file that is renamed into place, so a
+concurrent or interrupted build never leaves a half-written library behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+import casadi as ca
+
+from kneeaan.errors import SolverError
+from kneeaan.mpc.ocp import OcpStructure
+
+CACHE_ENV = "KNEEAAN_CACHE_DIR"
+
+
+def default_cache_dir() -> Path:
+    """``$KNEEAAN_CACHE_DIR`` if set, else ``~/.cache/kneeaan/mpc``."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "kneeaan" / "mpc"
+
+
+def find_compiler() -> str | None:
+    """Path of the system C compiler (``$CC``, ``cc``, ``gcc`` or ``clang``), or None."""
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and (path := shutil.which(name)):
+            return path
+    return None
+
+
+def _compiler_identity(compiler: str) -> str:
+    try:
+        out = subprocess.run([compiler, "--version"], capture_output=True, text=True,
+                             timeout=10, check=False).stdout
+    except OSError:
+        return compiler
+    return out.splitlines()[0] if out else compiler
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def generate_source(function: ca.Function) -> str:
+    """C source of ``function`` and its dependencies (casadi ``CodeGenerator``)."""
+    generator = ca.CodeGenerator(f"{function.name()}.c", {"with_header": False})
+    generator.add(function)
+    return generator.dump()
+
+
+def cache_key(source: str, structure: OcpStructure, compiler: str,
+              flags: tuple[str, ...]) -> str:
+    """Hex digest identifying one compiled library."""
+    description = {
+        "structure": asdict(structure),
+        "casadi": ca.__version__,
+        "compiler": _compiler_identity(compiler),
+        "flags": list(flags),
+        "cpu": _cpu_model() if any("native" in f for f in flags) else platform.machine(),
+    }
+    digest = hashlib.sha256(json.dumps(description, sort_keys=True).encode())
+    digest.update(source.encode())
+    return digest.hexdigest()[:24]
+
+
+def compile_library(source: str, name: str, key: str, cache_dir: Path, compiler: str,
+                    flags: tuple[str, ...]) -> Path:
+    """Return the cached shared library for ``key``, building it if it is missing.
+
+    Raises
+    ------
+    SolverError
+        If the compiler fails (its stderr is part of the message).
+    """
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    target = cache_dir / f"{name}_{key}.so"
+    if target.exists():
+        return target
+    with tempfile.TemporaryDirectory(dir=cache_dir, prefix=".build-") as tmp:
+        c_file = Path(tmp) / f"{name}.c"
+        c_file.write_text(source)
+        so_tmp = Path(tmp) / f"{name}.so"
+        cmd = [compiler, *flags, str(c_file), "-o", str(so_tmp), "-lm"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise SolverError(
+                f"compiling the MPC solver failed ({' '.join(cmd)}): {proc.stderr.strip()}")
+        os.replace(so_tmp, target)  # atomic on one filesystem
+    (cache_dir / f"{name}_{key}.c").write_text(source)
+    return target

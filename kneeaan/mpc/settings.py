@@ -1,0 +1,87 @@
+"""Settings of the MPC (DESIGN §5): horizon, discretisation, weights, bounds, solver."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from kneeaan.config import FrozenModel
+
+TorqueReference = Literal["zero", "gravity"]
+
+
+class MpcSettings(FrozenModel):
+    """Everything that defines the MPC problem and how it is solved.
+
+    The cost over the horizon is (DESIGN §5, the paper's eq. 2 with the sign fix of §1.1)
+    ``Σ_{k=0}^{N-1} m_k·w_theta·(θr_{k+1} − θ_{k+1})² + w_tau·(u_k − r_k)²`` with
+    ``r_k = 0`` (``torque_reference="zero"``, the paper) or ``r_k = τg·sin θ_k``
+    (``"gravity"``: safety mode then means "compliant, leg carried").
+    """
+
+    horizon_s: float = Field(0.2, gt=0, le=5.0, description="prediction horizon, s")
+    intervals: int = Field(20, ge=2, le=400, description="shooting intervals N")
+    rk4_steps: int = Field(2, ge=1, le=20, description="RK4 steps per shooting interval")
+    w_theta: float = Field(1e4, gt=0, description="tracking weight, 1/rad²")
+    w_tau: float = Field(0.1, gt=0, description="torque weight, 1/(N·m)²")
+    terminal_weight: float = Field(
+        0.0,
+        ge=0,
+        description="extra weight on the tracking of θ and θ̇ at the horizon's end, as a "
+        "multiple of m_{N-1}·w_theta (0 = the paper: no terminal cost)",
+    )
+    theta_bounds: tuple[float, float] = Field((0.0, 1.4), description="θ bounds, rad")
+    theta_dot_bounds: tuple[float, float] = Field((-2.0, 2.0), description="θ̇ bounds, rad/s")
+    tau_bounds: tuple[float, float] = Field((-25.0, 25.0), description="τe bounds, N·m")
+    tick_s: float = Field(
+        0.002,
+        gt=0,
+        description="time between successive steps (the control period), s; the warm start "
+        "is the previous solution shifted by this much (interpolated between intervals)",
+    )
+    torque_reference: TorqueReference = "zero"
+    human_torque_in_model: bool = True
+    slack_penalty: float = Field(
+        1e3,
+        gt=0,
+        description="exact L1 penalty on state-bound violation, per rad (or rad/s) and per "
+        "interval, in units of w_theta (the objective is divided by w_theta)",
+    )
+    max_iterations: int = Field(
+        1, ge=1, le=1000, description="SQP iterations per tick (1 = real-time iteration)"
+    )
+    first_solve_iterations: int = Field(
+        100, ge=1, le=10000, description="SQP iterations allowed for the first (cold) solve"
+    )
+    step_tolerance: float = Field(
+        1e-9, gt=0, description="converged when the SQP step's max-norm falls below this"
+    )
+    qp_solver: Literal["qrqp"] = "qrqp"
+    qp_dual_inf_tol: float = Field(1e-6, gt=0, description="qrqp dual_inf_tol")
+    qp_constr_viol_tol: float = Field(1e-8, gt=0, description="qrqp constr_viol_tol")
+    qp_max_iter: int = Field(1000, ge=1, description="qrqp iteration limit")
+    qp_violation_tol: float = Field(
+        1e-6, gt=0, description="largest QP bound/constraint residual accepted after a solve"
+    )
+    compile_flags: tuple[str, ...] = ("-O3", "-march=native", "-fPIC", "-shared")
+
+    @field_validator("theta_bounds", "theta_dot_bounds", "tau_bounds")
+    @classmethod
+    def _ordered(cls, value: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = value
+        if not lo < hi:
+            raise ValueError(f"lower bound must be below upper bound, got {value!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _zero_torque_allowed(self) -> MpcSettings:
+        lo, hi = self.tau_bounds
+        if lo > 0 or hi < 0:
+            raise ValueError(f"tau_bounds must contain 0 N·m, got {self.tau_bounds!r}")
+        return self
+
+    @property
+    def dt_s(self) -> float:
+        """Length of one shooting interval, s."""
+        return self.horizon_s / self.intervals
