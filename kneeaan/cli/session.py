@@ -1,0 +1,88 @@
+"""``kneeaan session``: one controlled session for a subject (DESIGN §7)."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from kneeaan.cli.common import app_state, emit_json, stderr_console
+from kneeaan.control.realtime import parse_sim_fault
+from kneeaan.errors import ConfigError
+
+
+def session(
+    subject: str = typer.Option(..., "--subject", help="Subject ID (needs a profile)."),
+    mode: str = typer.Option(None, "--mode", help="aan|passive|assist|safety|pd "
+                             "(default: the profile's)."),
+    condition: str = typer.Option("R", "--condition", help="R|EA|ER|FA|FR: the simulated "
+                                  "person's behaviour, or the instruction on hardware."),
+    duration: float = typer.Option(24.0, "--duration", help="Trial length, s (> 0)."),
+    preset: str = typer.Option(None, "--preset", help="safe|paper (default: the profile's)."),
+    backend: str = typer.Option("sim", "--backend", help="sim|hebi"),
+    emg: str = typer.Option("sim", "--emg", help="sim|lsl"),
+    realtime: bool = typer.Option(True, "--realtime/--fast",
+                                  help="Paced in real time, or unpaced (simulator only)."),
+    virtual_subject: str = typer.Option(None, "--virtual-subject",
+                                        help="Simulated person: paper-S1|paper-S2|paper-S3 "
+                                        "or a TOML file (default: the profile's)."),
+    sim_fault: list[str] = typer.Option(None, "--sim-fault", help="KIND@SECONDS, repeatable: "
+                                        "emg-dropout, emg-saturation, encoder-nan, "
+                                        "joint-limit, solver-failure, overrun."),
+    p_a: float = typer.Option(None, "--p-a", help="Assistance level pA in [0, 1]."),
+    p_s: float = typer.Option(None, "--p-s", help="Safety level pS in [0, 1]."),
+    r_th: float = typer.Option(None, "--r-th", help="Halting threshold R_th in [0, 1]."),
+    adaptation: bool = typer.Option(None, "--adaptation/--no-adaptation",
+                                    help="Trajectory halting on/off (default: profile)."),
+    seed: int = typer.Option(0, "--seed", help="Simulator seed."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object (log path "
+                                  "and summary metrics) and no live view."),
+) -> None:
+    """Run one controlled session and log it under subjects/<ID>/sessions/."""
+    from pydantic import ValidationError
+
+    from kneeaan.config import format_validation_error
+    from kneeaan.session import SessionRequest, run_subject_session
+
+    faults = tuple(parse_sim_fault(text) for text in (sim_fault or ()))
+    try:
+        request = SessionRequest(
+            subject_id=subject, mode=mode, condition=condition, duration_s=duration,
+            preset=preset, backend=backend, emg=emg, paced=realtime,
+            virtual_subject=virtual_subject, faults=faults, p_a=p_a, p_s=p_s, r_th=r_th,
+            adaptation=adaptation, seed=seed)
+    except ValidationError as err:
+        message = format_validation_error(err, "kneeaan session")
+        for field, option in (("duration_s", "--duration"), ("p_a", "--p-a"),
+                              ("p_s", "--p-s"), ("r_th", "--r-th")):
+            message = message.replace(f"{field}:", f"{option}:")
+        raise ConfigError(message) from None
+
+    show_live = not json_out and sys.stderr.isatty()
+    title = f"{subject} · {request.mode or 'profile mode'} · {condition}"
+    if show_live:
+        from kneeaan.cli.live import LiveView
+
+        with LiveView(stderr_console, title) as view:
+            result = run_subject_session(app_state.home, request, on_update=view.update)
+    else:
+        result = run_subject_session(app_state.home, request)
+
+    payload = {"log_path": str(result.log_path), "completed": result.completed,
+               "end_reason": result.end_reason, "ticks": result.ticks, "rows": result.rows,
+               "summary": result.summary}
+    if json_out:
+        emit_json(payload)
+    else:
+        s = result.summary
+        stderr_console.print(f"[bold]log:[/] {result.log_path}")
+        stderr_console.print(f"ended: {result.end_reason}; {result.rows} rows; deadline "
+                             f"misses {s['deadline_misses']}; faults {len(s['faults'])}")
+        print(result.log_path)
+    if not result.completed and result.end_reason not in ("end of plan", "e-stop"):
+        raise typer.Exit(1)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``kneeaan session`` to the root app."""
+    app.command("session")(session)

@@ -1,0 +1,788 @@
+"""The dedicated real-time controller process and its shared-memory channel (DESIGN §4).
+
+The supervisor (``kneeaan.session``) starts the controller with
+:class:`ControllerProcess`; the child (:func:`controller_main`, ``multiprocessing`` spawn)
+receives only plain configuration (:class:`ControllerSpec`: the law's configuration as
+JSON, the backend options, the plan and the loop settings), builds the backend and the law
+itself, signals ready, waits for "go", then runs :class:`RealtimeLoop` on absolute
+deadlines. Everything the two sides exchange lives in one :class:`Channel` of shared
+memory: a ring of per-tick records (``RECORD_DTYPE``), a ring of events, a ring of commands
+(stop, e-stop, p_a/p_s/r_th) and a status block with the heartbeats of both sides. No pipe,
+lock or thread is involved, so a side that dies cannot block the other.
+
+Heartbeats: the supervisor stamps ``supervisor_beat_ns`` every drain; the controller checks
+it every tick and safe-stops when it is older than ``heartbeat_timeout_s``. The controller
+stamps ``controller_beat_ns`` every tick; the supervisor reports a fault when it goes stale.
+"""
+
+from __future__ import annotations
+
+import gc
+import importlib
+import multiprocessing
+import os
+import signal
+import sys
+import time
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from kneeaan import errors
+from kneeaan.config import CONDITIONS, FrozenModel
+from kneeaan.control.flags import Flag
+from kneeaan.control.pacing import Pacer, configure_realtime
+from kneeaan.control.plan import SessionPlan, segment_message
+from kneeaan.control.record import RECORD_DTYPE
+from kneeaan.control.ring import SharedRecord, SharedRing
+from kneeaan.errors import ConfigError, KneeaanError
+
+# --------------------------------------------------------------------------------------------
+# configuration sent to the child
+
+
+class LoopSettings(FrozenModel):
+    """How the controller process runs its loop.
+
+    Attributes
+    ----------
+    rate_hz : float
+        Control rate, Hz.
+    paced : bool
+        True: real time on absolute deadlines; False: unpaced (``--fast``, simulator only).
+    spin_margin_s : float
+        Busy-wait this long before each deadline instead of sleeping, s.
+    realtime_priority : int
+        SCHED_FIFO priority asked for in paced mode (0 = do not ask).
+    cpu : int or None
+        CPU to pin the controller to in paced mode (-1 = last allowed CPU, None = no pinning).
+    heartbeat_timeout_s : float
+        Either side's heartbeat older than this is "gone", s.
+    late_tolerance_s : float
+        A tick starting later than this after its deadline is flagged LATE, s.
+    overrun_fraction : float
+        A tick whose compute time exceeds this fraction of the period is flagged OVERRUN.
+    burst_window_ticks, burst_count : int
+        ``burst_count`` LATE/OVERRUN ticks within the last ``burst_window_ticks`` are a
+        burst → safe stop; fewer are ridden out.
+    stop_timeout_s : float
+        A safe stop that has not completed after this long is cut short (actuator relaxed).
+    ready_timeout_s : float
+        How long the supervisor waits for the controller to build and signal ready, s.
+    ring_seconds : float
+        Capacity of the record ring, in seconds of ticks.
+    """
+
+    rate_hz: float = Field(500.0, gt=0, le=5000)
+    paced: bool = True
+    spin_margin_s: float = Field(2e-4, ge=0, le=0.01)
+    realtime_priority: int = Field(80, ge=0, le=99)
+    cpu: int | None = -1
+    heartbeat_timeout_s: float = Field(0.5, gt=0)
+    late_tolerance_s: float = Field(1e-3, gt=0)
+    overrun_fraction: float = Field(0.9, gt=0)
+    burst_window_ticks: int = Field(25, ge=1)
+    burst_count: int = Field(5, ge=1)
+    stop_timeout_s: float = Field(5.0, gt=0)
+    ready_timeout_s: float = Field(300.0, gt=0)
+    ring_seconds: float = Field(4.0, gt=0)
+
+
+class SimFault(FrozenModel):
+    """A fault injected at a time of the session (``--sim-fault KIND@SECONDS``)."""
+
+    kind: str
+    at_s: float = Field(ge=0)
+
+
+#: Faults the simulator backend injects; the others are controller-side (the law's config).
+BACKEND_FAULTS = ("emg-dropout", "emg-saturation", "encoder-nan", "joint-limit")
+LAW_FAULTS = ("solver-failure", "overrun")
+FAULT_KINDS = BACKEND_FAULTS + LAW_FAULTS
+
+
+def parse_sim_fault(text: str) -> SimFault:
+    """Parse ``KIND@SECONDS`` (e.g. ``encoder-nan@3.5``); raise ``ConfigError`` otherwise."""
+    kind, sep, at = text.partition("@")
+    if not sep:
+        raise ConfigError(f"--sim-fault {text!r}: expected KIND@SECONDS, e.g. encoder-nan@3.5")
+    check_kind = kind.strip()
+    try:
+        errors.check_option("--sim-fault kind", check_kind, FAULT_KINDS)
+    except ConfigError as exc:
+        raise ConfigError(f"--sim-fault {text!r}: {exc}") from None
+    try:
+        at_s = float(at)
+    except ValueError:
+        raise ConfigError(f"--sim-fault {text!r}: time {at!r} is not a number of seconds") \
+            from None
+    if not np.isfinite(at_s) or at_s < 0:
+        raise ConfigError(f"--sim-fault {text!r}: time must be finite and >= 0 s")
+    return SimFault(kind=check_kind, at_s=at_s)
+
+
+class BackendSpec(FrozenModel):
+    """Which backend the controller builds, as plain data.
+
+    Attributes
+    ----------
+    kind : str
+        ``"sim"`` or ``"hebi"``.
+    emg : str
+        ``"sim"`` or ``"lsl"``.
+    condition : str
+        Initial condition of the simulated person.
+    seed : int
+        Simulator seed.
+    virtual_subject : dict or None
+        ``VirtualSubject`` as JSON data (simulator; None = exoskeleton alone).
+    simulator : dict
+        ``SimulatorSettings`` overrides as JSON data.
+    options : dict
+        Backend-specific options passed on to the backend factory (hardware).
+    faults : tuple of SimFault
+        Backend-side faults to schedule (simulator).
+    """
+
+    kind: str = "sim"
+    emg: str = "sim"
+    condition: str = "R"
+    seed: int = 0
+    virtual_subject: dict[str, Any] | None = None
+    simulator: dict[str, Any] = Field(default_factory=dict)
+    options: dict[str, Any] = Field(default_factory=dict)
+    faults: tuple[SimFault, ...] = ()
+
+    def model_post_init(self, __context) -> None:
+        errors.check_option("backend", self.kind, ("sim", "hebi"))
+        errors.check_option("emg", self.emg, ("sim", "lsl"))
+        errors.check_option("condition", self.condition, CONDITIONS)
+        for fault in self.faults:
+            errors.check_option("backend fault kind", fault.kind, BACKEND_FAULTS)
+
+
+class ControllerSpec(FrozenModel):
+    """Everything the controller process needs, as plain JSON-serialisable data.
+
+    Attributes
+    ----------
+    law : dict
+        ``LawConfig`` as JSON data (``LawConfig.model_dump(mode="json")``).
+    backend : BackendSpec
+    plan : SessionPlan
+    loop : LoopSettings
+    """
+
+    law: dict[str, Any]
+    backend: BackendSpec = BackendSpec()
+    plan: SessionPlan
+    loop: LoopSettings = LoopSettings()
+
+
+# --------------------------------------------------------------------------------------------
+# the shared channel
+
+EVENT_DTYPE = np.dtype([("t", "f8"), ("kind", "S32"), ("message", "S472")])
+COMMAND_DTYPE = np.dtype([("code", "u4"), ("value", "f8")])
+STATUS_DTYPE = np.dtype([
+    ("supervisor_beat_ns", "i8"),
+    ("controller_beat_ns", "i8"),
+    ("state", "i4"),
+    ("go", "i4"),
+    ("pid", "i8"),
+    ("ticks", "u8"),
+    ("late_ticks", "u8"),
+    ("overrun_ticks", "u8"),
+    ("skipped_deadlines", "u8"),
+    ("max_lateness_ns", "i8"),
+    ("events_dropped", "u8"),
+    ("error_type", "S64"),
+    ("error", "S1024"),
+    ("end_reason", "S480"),
+])
+
+
+class Command(IntEnum):
+    """Commands the supervisor sends to the controller."""
+
+    STOP = 1  # safe stop (end the session early)
+    ESTOP = 2  # emergency safe stop (e-stop button, Ctrl-C, SIGTERM)
+    SET_P_A = 3
+    SET_P_S = 4
+    SET_R_TH = 5
+
+
+_PARAMETER_OF = {Command.SET_P_A: "p_a", Command.SET_P_S: "p_s", Command.SET_R_TH: "r_th"}
+
+
+class State(IntEnum):
+    """Lifecycle of the controller process, as published in the status block."""
+
+    STARTING = 0
+    READY = 1
+    RUNNING = 2
+    DONE = 3
+    FAILED = 4
+
+
+def _text(value: str, size: int) -> bytes:
+    data = value.encode("utf-8")
+    if len(data) > size:
+        data = data[: size - 3] + b"..."
+    return data
+
+
+class Channel:
+    """The shared memory one session's two processes communicate through.
+
+    Create it on the supervisor side (:meth:`create`), pass :attr:`names` to the child,
+    which attaches with :meth:`attach`. The creator unlinks it at the end.
+    """
+
+    def __init__(self, records: SharedRing, events: SharedRing, commands: SharedRing,
+                 status: SharedRecord, owner: bool):
+        self.records = records
+        self.events = events
+        self.commands = commands
+        self._status_block = status
+        self.status = status.view  # a 1-element structured view into the shared block
+        self.owner = owner
+
+    @classmethod
+    def create(cls, record_capacity: int, event_capacity: int = 512,
+               command_capacity: int = 64) -> Channel:
+        """Allocate a new channel (supervisor side)."""
+        status = SharedRecord(STATUS_DTYPE)
+        return cls(SharedRing(RECORD_DTYPE, record_capacity), SharedRing(EVENT_DTYPE,
+                   event_capacity), SharedRing(COMMAND_DTYPE, command_capacity), status, True)
+
+    @classmethod
+    def attach(cls, names: dict[str, str]) -> Channel:
+        """Attach to a channel by the names of its blocks (controller side)."""
+        return cls(SharedRing(RECORD_DTYPE, name=names["records"]),
+                   SharedRing(EVENT_DTYPE, name=names["events"]),
+                   SharedRing(COMMAND_DTYPE, name=names["commands"]),
+                   SharedRecord(STATUS_DTYPE, name=names["status"]), False)
+
+    @property
+    def names(self) -> dict[str, str]:
+        """Names of the shared blocks (plain data for the child)."""
+        return {"records": self.records.name, "events": self.events.name,
+                "commands": self.commands.name, "status": self._status_block.name}
+
+    def get(self, field: str):
+        """Read one status field."""
+        value = self.status[field][0]
+        return value.decode("utf-8", "replace") if isinstance(value, bytes) else value
+
+    def set(self, field: str, value) -> None:
+        """Write one status field (text is UTF-8 encoded and truncated to fit)."""
+        if isinstance(value, str):
+            value = _text(value, STATUS_DTYPE[field].itemsize)
+        self.status[field] = value
+
+    def push_event(self, t_s: float, kind: str, message: str) -> bool:
+        """Publish one event (controller side); False if the event ring was full."""
+        event = np.zeros((), EVENT_DTYPE)
+        event["t"] = t_s
+        event["kind"] = _text(kind, 32)
+        event["message"] = _text(message, EVENT_DTYPE["message"].itemsize)
+        if self.events.push(event):
+            return True
+        self.status["events_dropped"] += 1
+        return False
+
+    def drain_events(self) -> list[tuple[float, str, str]]:
+        """Take the published events out as (t_s, kind, message) (supervisor side)."""
+        return [(float(e["t"]), e["kind"].decode("utf-8", "replace"),
+                 e["message"].decode("utf-8", "replace")) for e in self.events.drain()]
+
+    def close(self) -> None:
+        """Release this side's mappings and, on the creating side, destroy the blocks."""
+        self.status = None
+        for ring in (self.records, self.events, self.commands, self._status_block):
+            ring.close()
+            if self.owner:
+                ring.unlink()
+
+
+# --------------------------------------------------------------------------------------------
+# building the law and the backend inside the child
+
+
+def build_law(law_config: dict[str, Any], *, paced: bool = True):
+    """Build the control law from its JSON configuration (``ControlLaw.from_config``).
+
+    Unpaced (``paced=False``) there is no real time to overrun: the MPC's wall-clock solve
+    budget is not enforced, so that results do not depend on how loaded the machine is
+    (injected ``overrun`` faults still act).
+    """
+    from kneeaan.control.law import ControlLaw, LawConfig
+
+    cfg = LawConfig.model_validate(law_config)
+    if not paced:
+        safety = cfg.safety.model_copy(update={"solve_budget_s": float("inf")})
+        cfg = cfg.model_copy(update={"safety": safety})
+    return ControlLaw.from_config(cfg)
+
+
+def build_backend(spec: BackendSpec):
+    """Build (not open) the backend described by ``spec``, with its faults scheduled."""
+    try:
+        factory = importlib.import_module("kneeaan.hardware.factory")
+    except ModuleNotFoundError:
+        factory = None
+    if factory is not None:
+        backend = factory.make_backend(spec)
+    else:  # the hardware factory has not landed: the simulator only
+        if spec.kind != "sim" or spec.emg != "sim":
+            raise ConfigError(f"backend {spec.kind!r}/{spec.emg!r} is not available in this "
+                              "build; allowed: 'sim'/'sim'")
+        from kneeaan.hardware import sim
+
+        settings = sim.SimulatorSettings.model_validate(spec.simulator)
+        subject = (None if spec.virtual_subject is None
+                   else sim.VirtualSubject.model_validate(spec.virtual_subject))
+        backend = sim.SimBackend(settings, subject, condition=spec.condition, seed=spec.seed)
+    for fault in spec.faults:
+        backend.schedule_fault(fault.kind, fault.at_s)
+    return backend
+
+
+# --------------------------------------------------------------------------------------------
+# the loop
+
+
+class RealtimeLoop:
+    """Run a :class:`SessionPlan` tick by tick (controller side).
+
+    Parameters
+    ----------
+    spec : ControllerSpec
+    law
+        The control law (``ControlLaw``): ``start``, ``tick``, ``set_reference``,
+        ``set_parameter``, ``request_stop``, ``stopped``, ``pop_events``.
+    backend
+        An opened ``Backend``.
+    channel : Channel
+        Where records, events and heartbeats go.
+    """
+
+    def __init__(self, spec: ControllerSpec, law, backend, channel: Channel):
+        self.spec = spec
+        self.settings = spec.loop
+        self.law = law
+        self.backend = backend
+        self.channel = channel
+        self.period_s = 1.0 / self.settings.rate_hz
+        self.pacer = Pacer(self.period_s, paced=self.settings.paced,
+                           spin_margin_s=self.settings.spin_margin_s)
+        self.stop_reason: str | None = None
+        self.end_reason = ""
+        self._terminate = False  # set from a signal handler
+        self.heartbeat_lost_tick: int | None = None
+
+    # --- helpers called rarely --------------------------------------------------------------
+    def _event(self, t_s: float, kind: str, message: str) -> None:
+        self.channel.push_event(t_s, kind, message)
+
+    def _forward_law_events(self) -> None:
+        for t_s, kind, message in self.law.pop_events():
+            self._event(t_s, kind, message)
+
+    def _request_stop(self, t_s: float, reason: str, *, emergency: bool = False) -> None:
+        if self.stop_reason is not None:
+            return
+        self.stop_reason = reason
+        self.law.request_stop(reason, emergency=emergency)  # the law logs the event
+
+    def _handle_commands(self, t_s: float) -> None:
+        for cmd in self.channel.commands.drain():
+            code = int(cmd["code"])
+            value = float(cmd["value"])
+            if code == Command.STOP:
+                self._request_stop(t_s, "stop requested by the supervisor")
+            elif code == Command.ESTOP:
+                self._request_stop(t_s, "e-stop", emergency=True)
+            elif code in _PARAMETER_OF:
+                name = _PARAMETER_OF[Command(code)]
+                try:
+                    self.law.set_parameter(name, value)  # the law logs the event
+                except (KneeaanError, ValueError) as exc:
+                    self._event(t_s, "command-rejected", f"{name}={value:g}: {exc}")
+            else:
+                self._event(t_s, "command-rejected", f"unknown command code {code}")
+
+    def _wait_for_ring_space(self) -> None:
+        """Unpaced mode only: wait for the supervisor to drain (it is not real time)."""
+        channel = self.channel
+        timeout_ns = round(self.settings.heartbeat_timeout_s * 1e9)
+        while channel.records.free() == 0:
+            if time.monotonic_ns() - int(channel.status["supervisor_beat_ns"][0]) > timeout_ns:
+                return  # the supervisor is gone: drop (the heartbeat check stops the loop)
+            time.sleep(1e-4)
+
+    def _start_segment(self, index: int, t_s: float) -> None:
+        segment = self.spec.plan.segments[index]
+        self.law.set_reference(segment.reference, t_s)
+        set_condition = getattr(self.backend, "set_condition", None)
+        if set_condition is not None:
+            set_condition(segment.condition)
+        self._event(t_s, "trial-start", segment_message(segment))
+
+    # --- the loop ---------------------------------------------------------------------------
+    def run(self) -> int:
+        """Run the plan to its end (or a safe stop); return the number of ticks run."""
+        settings = self.settings
+        channel = self.channel
+        status = channel.status
+        records = channel.records
+        commands = channel.commands
+        law = self.law
+        backend = self.backend
+        actuator = backend.actuator
+        emg_source = backend.emg
+        period_s = self.period_s
+        paced = settings.paced
+        heartbeat_timeout_ns = round(settings.heartbeat_timeout_s * 1e9)
+        late_ns = round(settings.late_tolerance_s * 1e9)
+        overrun_s = settings.overrun_fraction * period_s
+        window = [0] * settings.burst_window_ticks
+        window_sum = 0
+        burst_count = settings.burst_count
+        boundaries = self.spec.plan.boundary_ticks(settings.rate_hz)
+        segments = self.spec.plan.segments
+        stop_timeout_ticks = max(1, round(settings.stop_timeout_s * settings.rate_hz))
+        late_flag = int(Flag.LATE)
+        overrun_flag = int(Flag.OVERRUN)
+        heartbeat_flag = int(Flag.HEARTBEAT_LOST)
+        nan = float("nan")
+
+        record = np.zeros((), RECORD_DTYPE)
+        feedback = actuator.read()
+        t_s = feedback.t_s
+        law.start(feedback)
+        if paced:
+            for note in configure_realtime(settings.realtime_priority, settings.cpu):
+                self._event(t_s, "realtime", note)
+        else:
+            self._event(t_s, "realtime", "unpaced (fast) mode: no deadlines; MPC solve-time "
+                        "budget not enforced")
+        self._forward_law_events()
+
+        segment_index = 0
+        next_boundary = boundaries[1]
+        stop_tick = -1
+        heartbeat_lost = False
+        late_ticks = overrun_ticks = 0
+        max_lateness_ns = 0
+        tick = 0
+        self._start_segment(0, t_s)
+
+        gc.collect()
+        gc.disable()
+        channel.set("state", int(State.RUNNING))
+        self.pacer.start()
+        try:
+            while True:
+                lateness_ns = self.pacer.wait()
+                start_ns = time.monotonic_ns()
+                if len(commands):
+                    self._handle_commands(t_s)
+                if start_ns - int(status["supervisor_beat_ns"][0]) > heartbeat_timeout_ns:
+                    if not heartbeat_lost:
+                        heartbeat_lost = True
+                        self.heartbeat_lost_tick = tick
+                        self._request_stop(t_s, "supervisor heartbeat lost", emergency=True)
+                if self._terminate:
+                    self._terminate = False
+                    self._request_stop(t_s, "SIGTERM received by the controller",
+                                       emergency=True)
+
+                feedback = actuator.read()
+                t_s = feedback.t_s
+                if tick == next_boundary and stop_tick < 0:
+                    self._event(t_s, "trial-end", segment_message(segments[segment_index]))
+                    segment_index += 1
+                    if segment_index < len(segments):
+                        next_boundary = boundaries[segment_index + 1]
+                        self._start_segment(segment_index, t_s)
+                    else:
+                        self._request_stop(t_s, "end of plan")
+                if self.stop_reason is not None and stop_tick < 0:
+                    stop_tick = tick
+                emg = emg_source.read()
+                tau_e = law.tick(feedback, emg, record)
+                actuator.command_torque(tau_e)
+                backend.show_reference(float(record["theta_ref"]),
+                                       float(record["theta_dot_ref"]))
+                truth = backend.ground_truth()
+                if truth is None:
+                    record["sim_tau_h"] = nan
+                    record["sim_activation"] = nan
+                else:
+                    record["sim_tau_h"] = truth["tau_h"]
+                    record["sim_activation"] = truth["activation"]
+                end_ns = time.monotonic_ns()
+
+                compute_s = (end_ns - start_ns) * 1e-9
+                flags = int(record["flags"])
+                bad = 0
+                if lateness_ns > late_ns:
+                    flags |= late_flag
+                    late_ticks += 1
+                    bad = 1
+                if compute_s > overrun_s:
+                    flags |= overrun_flag
+                    overrun_ticks += 1
+                    bad = 1
+                if heartbeat_lost:
+                    flags |= heartbeat_flag
+                if lateness_ns > max_lateness_ns:
+                    max_lateness_ns = lateness_ns
+                record["flags"] = flags
+                record["tick"] = tick
+                record["compute_time"] = compute_s
+                record["lateness"] = lateness_ns * 1e-9
+                if not paced and records.free() == 0:
+                    self._wait_for_ring_space()
+                records.push(record)
+                self._forward_law_events()
+                status["controller_beat_ns"] = end_ns
+                status["ticks"] = tick + 1
+                status["late_ticks"] = late_ticks
+                status["overrun_ticks"] = overrun_ticks
+
+                slot = tick % len(window)
+                window_sum += bad - window[slot]
+                window[slot] = bad
+                if window_sum >= burst_count and self.stop_reason is None:
+                    self._request_stop(
+                        t_s, f"overrun burst: {window_sum} late/overrun ticks in the last "
+                        f"{len(window)}", emergency=True)
+                    self._event(t_s, "fault", f"overrun burst at tick {tick}")
+
+                backend.advance(period_s)
+                tick += 1
+                if law.stopped:
+                    self.end_reason = self.stop_reason or "safe stop by the safety supervisor"
+                    break
+                if stop_tick >= 0 and tick - stop_tick > stop_timeout_ticks:
+                    actuator.relax()
+                    self.end_reason = (f"{self.stop_reason}; safe stop not complete after "
+                                       f"{settings.stop_timeout_s:g} s: actuator relaxed")
+                    self._event(t_s, "fault", self.end_reason)
+                    break
+        finally:
+            gc.enable()
+            status["late_ticks"] = late_ticks
+            status["overrun_ticks"] = overrun_ticks
+            status["skipped_deadlines"] = self.pacer.skipped
+            status["max_lateness_ns"] = max_lateness_ns
+        if segment_index < len(segments):
+            self._event(t_s, "trial-end", segment_message(segments[segment_index]) +
+                        " interrupted=1")
+        self._event(t_s, "session-end", self.end_reason)
+        return tick
+
+
+# --------------------------------------------------------------------------------------------
+# the child process
+
+
+def controller_main(spec_json: str, names: dict[str, str]) -> None:
+    """Entry point of the controller process (spawned; arguments are plain data)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
+    channel = Channel.attach(names)
+    channel.set("pid", os.getpid())
+    loop: RealtimeLoop | None = None
+
+    def on_sigterm(signum, frame):  # SIGTERM sent to the controller itself
+        if loop is not None:
+            loop._terminate = True
+        else:
+            raise SystemExit(143)
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+    backend = None
+    try:
+        spec = ControllerSpec.model_validate_json(spec_json)
+        law = build_law(spec.law, paced=spec.loop.paced)
+        backend = build_backend(spec.backend)
+        backend.open()
+        loop = RealtimeLoop(spec, law, backend, channel)
+        channel.set("controller_beat_ns", time.monotonic_ns())
+        channel.set("state", int(State.READY))
+        timeout_ns = round(spec.loop.heartbeat_timeout_s * 1e9)
+        while not int(channel.get("go")):
+            now = time.monotonic_ns()
+            channel.set("controller_beat_ns", now)
+            if now - int(channel.get("supervisor_beat_ns")) > timeout_ns:
+                raise errors.SafetyFault("supervisor gone before the session started")
+            time.sleep(0.005)
+        loop.run()
+        channel.set("end_reason", loop.end_reason)
+        channel.set("state", int(State.DONE))
+        if loop.heartbeat_lost_tick is not None:
+            # Nobody may be reading the log any more: say on stderr what the controller did.
+            print(f"kneeaan controller: supervisor heartbeat lost at tick "
+                  f"{loop.heartbeat_lost_tick}; {loop.end_reason}; "
+                  f"{int(channel.get('ticks'))} ticks run; safe stop complete={law.stopped}",
+                  file=sys.stderr, flush=True)
+    except BaseException as exc:  # noqa: BLE001 - reported to the supervisor, then re-raised
+        channel.set("error_type", type(exc).__name__)
+        channel.set("error", str(exc) or type(exc).__name__)
+        channel.set("state", int(State.FAILED))
+        if not isinstance(exc, KneeaanError | SystemExit):
+            raise
+    finally:
+        if backend is not None:
+            try:
+                backend.close()
+            except Exception as exc:  # noqa: BLE001 - the device must still be released
+                print(f"kneeaan controller: closing the backend failed: {exc}",
+                      file=sys.stderr, flush=True)
+        channel.close()
+
+
+# --------------------------------------------------------------------------------------------
+# the supervisor's handle
+
+
+def _error_from_status(error_type: str, message: str) -> KneeaanError:
+    cls = getattr(errors, error_type, None)
+    if isinstance(cls, type) and issubclass(cls, KneeaanError):
+        return cls(message)
+    return errors.KneeaanError(f"controller process failed: {error_type}: {message}")
+
+
+class ControllerProcess:
+    """Supervisor-side handle of one controller process.
+
+    Parameters
+    ----------
+    spec : ControllerSpec
+        What the controller runs.
+    """
+
+    def __init__(self, spec: ControllerSpec):
+        self.spec = spec
+        capacity = max(64, round(spec.loop.ring_seconds * spec.loop.rate_hz))
+        self.channel = Channel.create(capacity)
+        self._process: multiprocessing.process.BaseProcess | None = None
+        self._timeout_ns = round(spec.loop.heartbeat_timeout_s * 1e9)
+
+    # --- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Spawn the controller process (it starts building the backend and the law)."""
+        ctx = multiprocessing.get_context("spawn")
+        self.beat()
+        self._process = ctx.Process(target=controller_main, name="kneeaan-controller",
+                                    args=(self.spec.model_dump_json(), self.channel.names),
+                                    daemon=False)
+        self._process.start()
+
+    def wait_ready(self, timeout_s: float | None = None, poll=None) -> None:
+        """Wait until the controller is ready; raise its error if it failed to build.
+
+        Parameters
+        ----------
+        timeout_s : float, optional
+            Default: ``spec.loop.ready_timeout_s``.
+        poll : callable, optional
+            Called about every 10 ms while waiting (e.g. to keep a spinner alive).
+        """
+        deadline = time.monotonic() + (timeout_s or self.spec.loop.ready_timeout_s)
+        while True:
+            self.beat()
+            state = self.state
+            if state == State.READY:
+                return
+            if state == State.FAILED:
+                self.join(5.0)
+                raise _error_from_status(self.channel.get("error_type"),
+                                         self.channel.get("error"))
+            if not self._process.is_alive():
+                raise errors.KneeaanError(
+                    f"controller process exited with code {self._process.exitcode} "
+                    "before it was ready")
+            if time.monotonic() > deadline:
+                self.kill()
+                raise errors.KneeaanError("controller process not ready in time")
+            if poll is not None:
+                poll()
+            time.sleep(0.01)
+
+    def go(self) -> None:
+        """Let the ready controller start its loop."""
+        self.beat()
+        self.channel.set("go", 1)
+
+    def beat(self) -> None:
+        """Stamp the supervisor's heartbeat (call at least every ``heartbeat_timeout_s``)."""
+        self.channel.set("supervisor_beat_ns", time.monotonic_ns())
+
+    def send(self, command: Command, value: float = 0.0) -> bool:
+        """Queue a command for the controller (never blocks; False if the queue is full)."""
+        cmd = np.zeros((), COMMAND_DTYPE)
+        cmd["code"] = int(command)
+        cmd["value"] = value
+        return self.channel.commands.push(cmd)
+
+    def join(self, timeout_s: float | None = None) -> int | None:
+        """Wait for the process to exit; return its exit code (None if still running)."""
+        if self._process is None:
+            return None
+        self._process.join(timeout_s)
+        return self._process.exitcode
+
+    def kill(self) -> None:
+        """Kill the controller process (last resort)."""
+        if self._process is not None and self._process.is_alive():
+            self._process.kill()
+            self._process.join(5.0)
+
+    def close(self) -> None:
+        """Release the shared memory (after the process exited)."""
+        self.channel.close()
+
+    # --- observation -------------------------------------------------------------------------
+    @property
+    def pid(self) -> int | None:
+        """The controller process id."""
+        return None if self._process is None else self._process.pid
+
+    @property
+    def state(self) -> State:
+        """Lifecycle state published by the controller."""
+        return State(int(self.channel.get("state")))
+
+    @property
+    def alive(self) -> bool:
+        """True while the process runs and its heartbeat is fresh (once running)."""
+        if self._process is None or not self._process.is_alive():
+            return False
+        if self.state != State.RUNNING:
+            return True
+        beat = int(self.channel.get("controller_beat_ns"))
+        return time.monotonic_ns() - beat <= self._timeout_ns
+
+    def drain_records(self) -> np.ndarray:
+        """Take the published tick records out (oldest first)."""
+        return self.channel.records.drain()
+
+    def drain_events(self) -> list[tuple[float, str, str]]:
+        """Take the published events out as (t_s, kind, message)."""
+        return self.channel.drain_events()
+
+    def counters(self) -> dict[str, int]:
+        """The controller's counters: ticks, late/overrun ticks, skips, drops."""
+        ch = self.channel
+        return {"ticks": int(ch.get("ticks")), "late_ticks": int(ch.get("late_ticks")),
+                "overrun_ticks": int(ch.get("overrun_ticks")),
+                "skipped_deadlines": int(ch.get("skipped_deadlines")),
+                "max_lateness_s": int(ch.get("max_lateness_ns")) * 1e-9,
+                "records_dropped": ch.records.dropped,
+                "events_dropped": int(ch.get("events_dropped"))}

@@ -1,0 +1,476 @@
+"""One controlled session: the supervisor side of the real-time controller (DESIGN §4, §9).
+
+:func:`run_session` starts the controller process, drains its ring buffer into the HDF5
+session log (flushed at least every 0.5 s, readable while written), forwards Ctrl-C and
+SIGTERM as a safe stop, watches the controller's heartbeat, and returns the log path with
+summary metrics. :func:`run_subject_session` is what ``kneeaan session`` does: resolve the
+subject's profile, the preset and the overrides into a law configuration, pick the log path
+under ``subjects/<ID>/sessions/`` and run one trial.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from kneeaan import __version__
+from kneeaan.config import CONDITIONS, FrozenModel
+from kneeaan.control.flags import Flag
+from kneeaan.control.plan import Segment, SessionPlan, parse_segment_message, segment_message
+from kneeaan.control.realtime import (
+    BACKEND_FAULTS,
+    LAW_FAULTS,
+    BackendSpec,
+    Command,
+    ControllerProcess,
+    ControllerSpec,
+    LoopSettings,
+    SimFault,
+    State,
+)
+from kneeaan.errors import ConfigError, KneeaanError, SafetyFault, check_option
+
+__all__ = [
+    "Segment", "SessionPlan", "SessionResult", "LiveSnapshot", "SessionRequest",
+    "run_session", "run_subject_session", "segment_message", "parse_segment_message",
+]
+
+MODES = ("aan", "passive", "assist", "safety", "pd")
+FLUSH_EVERY_S = 0.25  # well inside the 0.5 s the log format promises
+UPDATE_EVERY_S = 0.1  # live view refresh
+
+
+@dataclass(frozen=True)
+class LiveSnapshot:
+    """What the live view shows, about 10 times a second.
+
+    Attributes
+    ----------
+    record : numpy.void or None
+        The newest tick record (``RECORD_DTYPE``), None before the first.
+    elapsed_s, total_s : float
+        Session time run and planned, s.
+    mode : str
+        The configured mode (``aan``...).
+    counters : dict
+        The controller's counters (ticks, late/overrun ticks, drops...).
+    recent_events : tuple
+        The last few (t_s, kind, message).
+    stopping : bool
+        A safe stop has been requested.
+    """
+
+    record: Any
+    elapsed_s: float
+    total_s: float
+    mode: str
+    counters: dict
+    recent_events: tuple
+    stopping: bool
+
+
+@dataclass(frozen=True)
+class SessionResult:
+    """The outcome of one session.
+
+    Attributes
+    ----------
+    log_path : Path
+        The closed HDF5 session log.
+    summary : dict
+        Summary metrics (see :func:`kneeaan.session_summary.summarize_log`).
+    end_reason : str
+        Why the loop ended (``end of plan``, ``e-stop``, a fault...).
+    completed : bool
+        True when the plan ran to its end (no fault, no interruption).
+    ticks, rows : int
+        Ticks the controller ran and rows the log holds.
+    """
+
+    log_path: Path
+    summary: dict
+    end_reason: str
+    completed: bool
+    ticks: int
+    rows: int
+    events: list = field(default_factory=list)
+
+
+class _SignalForwarder:
+    """Turn SIGINT/SIGTERM into a flag while a session runs (main thread only)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.received: str | None = None
+        self._previous = {}
+
+    def __enter__(self):
+        if self.enabled:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        self.received = signal.Signals(signum).name
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def _jsonable_config(obj) -> dict:
+    if hasattr(obj, "model_dump"):
+        return obj.model_dump(mode="json")
+    return json.loads(json.dumps(obj))
+
+
+def run_session(
+    plan: SessionPlan,
+    *,
+    law_config,
+    log_path: Path,
+    attrs: dict[str, Any],
+    backend: BackendSpec = BackendSpec(),
+    loop: LoopSettings = LoopSettings(),
+    sim_attrs: dict[str, Any] | None = None,
+    on_update: Callable[[LiveSnapshot], None] | None = None,
+    handle_signals: bool = True,
+) -> SessionResult:
+    """Run ``plan`` in a controller process and log it.
+
+    Parameters
+    ----------
+    plan : SessionPlan
+        Trial segments to run.
+    law_config : LawConfig or dict
+        The control law's configuration (sent to the controller as JSON).
+    log_path : Path
+        Where the HDF5 log goes (must not exist).
+    attrs : dict
+        Root attributes of the log (subject, mode, preset, config, profile...).
+    backend : BackendSpec
+        Which backend the controller builds.
+    loop : LoopSettings
+        Rate, pacing (paced / ``--fast``), heartbeats, overrun policy.
+    sim_attrs : dict, optional
+        The virtual subject's parameters (``/sim`` attributes) on the simulator.
+    on_update : callable, optional
+        Called with a :class:`LiveSnapshot` about every 0.1 s (the live view).
+    handle_signals : bool
+        Turn Ctrl-C / SIGTERM into a safe stop while running (main thread only).
+
+    Returns
+    -------
+    SessionResult
+
+    Raises
+    ------
+    ConfigError, NotCalibratedError
+        The controller refused the configuration (nothing is logged).
+    SafetyFault
+        The controller process was lost mid-session (the log is closed with the event).
+    """
+    from kneeaan.session_summary import summarize_log
+    from kneeaan.storage import SessionLogWriter
+
+    log_path = Path(log_path)
+    if log_path.exists():
+        raise ConfigError(f"session log {log_path} already exists; refusing to overwrite it")
+    spec = ControllerSpec(law=_jsonable_config(law_config), backend=backend, plan=plan,
+                          loop=loop)
+    with_sim = backend.kind == "sim"
+    controller = ControllerProcess(spec)
+    events: list[tuple[float, str, str]] = []
+    rows = 0
+    lost: str | None = None
+    failure: KneeaanError | None = None
+    with _SignalForwarder(handle_signals) as signals:
+        controller.start()
+        try:
+            controller.wait_ready()
+            all_attrs = {**attrs, "rate_hz": loop.rate_hz,
+                         "pacing": "realtime" if loop.paced else "fast",
+                         "plan": plan.model_dump(mode="json"),
+                         "loop": loop.model_dump(mode="json"),
+                         "controller_pid": controller.pid}
+            with SessionLogWriter(log_path, attrs=all_attrs, with_sim=with_sim) as writer:
+                if with_sim and sim_attrs:
+                    writer.set_sim_attrs(sim_attrs)
+                controller.go()
+                rows, lost, failure = _supervise(controller, writer, plan, attrs, events,
+                                                 signals, on_update)
+                counters = controller.counters()
+                t_end = events[-1][0] if events else 0.0
+                writer.add_event(t_end, "supervisor",
+                                 f"rows={rows} ticks={counters['ticks']} "
+                                 f"late_ticks={counters['late_ticks']} "
+                                 f"overrun_ticks={counters['overrun_ticks']} "
+                                 f"skipped_deadlines={counters['skipped_deadlines']} "
+                                 f"records_dropped={counters['records_dropped']} "
+                                 f"events_dropped={counters['events_dropped']}")
+        finally:
+            if controller.join(10.0) is None:
+                controller.kill()
+            controller.close()
+    if failure is not None:
+        raise failure
+    if lost is not None:
+        raise SafetyFault(f"{lost}; log closed at {log_path}")
+    end_reason = next((m for _, k, m in reversed(events) if k == "session-end"), "")
+    summary = summarize_log(log_path)
+    summary["counters"] = counters
+    return SessionResult(log_path=log_path, summary=summary, end_reason=end_reason,
+                         completed=end_reason == "end of plan" and signals.received is None,
+                         ticks=counters["ticks"], rows=rows, events=events)
+
+
+def _supervise(controller: ControllerProcess, writer, plan: SessionPlan, attrs: dict,
+               events: list, signals: _SignalForwarder, on_update):
+    """The drain loop; returns (rows written, controller-lost reason, controller error)."""
+    rows = 0
+    last_record = None
+    stop_sent = False
+    paced = controller.spec.loop.paced
+    idle_sleep = 0.01 if paced else 0.001
+    last_flush = last_update = time.monotonic()
+    lost: str | None = None
+    failure: KneeaanError | None = None
+    while True:
+        controller.beat()
+        records = controller.drain_records()
+        if len(records):
+            writer.append_records(records)
+            rows += len(records)
+            last_record = records[-1]
+        for event in controller.drain_events():
+            writer.add_event(*event)
+            events.append(event)
+        if signals.received and not stop_sent:
+            t_s = float(last_record["t"]) if last_record is not None else 0.0
+            writer.add_event(t_s, "signal", f"{signals.received} received: safe stop")
+            controller.send(Command.ESTOP)
+            stop_sent = True
+        state = controller.state
+        if state in (State.DONE, State.FAILED):
+            if controller.join(5.0) is not None or state == State.DONE:
+                records = controller.drain_records()
+                if len(records):
+                    writer.append_records(records)
+                    rows += len(records)
+                for event in controller.drain_events():
+                    writer.add_event(*event)
+                    events.append(event)
+                if state == State.FAILED:
+                    failure = _controller_failure(controller)
+                    t_s = float(last_record["t"]) if last_record is not None else 0.0
+                    writer.add_event(t_s, "fault", f"controller failed: {failure}")
+                break
+        if not controller.alive:
+            code = controller.join(0.5)
+            lost = ("controller process died (exit code "
+                    f"{code})" if code is not None else "controller heartbeat lost")
+            t_s = float(last_record["t"]) if last_record is not None else 0.0
+            writer.add_event(t_s, "fault", lost)
+            controller.kill()
+            break
+        now = time.monotonic()
+        if now - last_flush >= FLUSH_EVERY_S:
+            writer.flush()
+            last_flush = now
+        if on_update is not None and now - last_update >= UPDATE_EVERY_S:
+            last_update = now
+            on_update(LiveSnapshot(
+                record=last_record,
+                elapsed_s=float(last_record["t"]) if last_record is not None else 0.0,
+                total_s=plan.duration_s, mode=str(attrs.get("mode", "")),
+                counters=controller.counters(), recent_events=tuple(events[-4:]),
+                stopping=stop_sent or (last_record is not None
+                                       and bool(int(last_record["flags"]) & Flag.SAFE_STOP))))
+        if not len(records):
+            time.sleep(idle_sleep)
+    writer.flush()
+    return rows, lost, failure
+
+
+def _controller_failure(controller: ControllerProcess) -> KneeaanError:
+    from kneeaan.control.realtime import _error_from_status
+
+    return _error_from_status(controller.channel.get("error_type"),
+                              controller.channel.get("error"))
+
+
+# --------------------------------------------------------------------------------------------
+# a session for a subject, from the profile (what `kneeaan session` runs)
+
+
+class SessionRequest(FrozenModel):
+    """One ``kneeaan session`` call, validated.
+
+    Attributes
+    ----------
+    subject_id : str
+    mode : str or None
+        None: the profile's mode.
+    condition : str
+    duration_s : float
+    preset : str or None
+        None: the profile's preset.
+    backend, emg : str
+    paced : bool
+        Real time (True) or unpaced ``--fast`` (False; simulator only).
+    virtual_subject : str or None
+        Name or TOML file; None: the profile's.
+    faults : tuple of SimFault
+    p_a, p_s, r_th : float or None
+    adaptation : bool or None
+    seed : int
+    """
+
+    subject_id: str
+    mode: str | None = None
+    condition: str = "R"
+    duration_s: float = 24.0
+    preset: str | None = None
+    backend: str = "sim"
+    emg: str = "sim"
+    paced: bool = True
+    virtual_subject: str | None = None
+    faults: tuple[SimFault, ...] = ()
+    p_a: float | None = Field(None, ge=0, le=1)
+    p_s: float | None = Field(None, ge=0, le=1)
+    r_th: float | None = Field(None, ge=0, le=1)
+    adaptation: bool | None = None
+    seed: int = 0
+
+    def model_post_init(self, __context) -> None:
+        if self.mode is not None:
+            check_option("mode", self.mode, MODES)
+        check_option("condition", self.condition, CONDITIONS)
+        if self.preset is not None:
+            check_option("preset", self.preset, ("safe", "paper"))
+        check_option("backend", self.backend, ("sim", "hebi"))
+        check_option("emg", self.emg, ("sim", "lsl"))
+        if not self.duration_s > 0 or not np.isfinite(self.duration_s):
+            raise ConfigError(f"--duration must be a finite number of seconds > 0, "
+                              f"got {self.duration_s!r}")
+        if not self.paced and self.backend != "sim":
+            raise ConfigError("--fast (unpaced) runs only on the simulator backend 'sim', "
+                              f"got backend {self.backend!r}")
+
+
+def _overrides(request: SessionRequest) -> dict[str, Any]:
+    overrides: dict[str, Any] = {}
+    for name in ("p_a", "p_s", "r_th", "adaptation"):
+        value = getattr(request, name)
+        if value is not None:
+            overrides[name] = value
+    law_faults = [f"{f.kind}@{f.at_s:g}" for f in request.faults if f.kind in LAW_FAULTS]
+    if law_faults:
+        overrides["faults"] = law_faults
+    return overrides
+
+
+def run_subject_session(
+    home: Path,
+    request: SessionRequest,
+    *,
+    loop: LoopSettings | None = None,
+    on_update: Callable[[LiveSnapshot], None] | None = None,
+    handle_signals: bool = True,
+) -> SessionResult:
+    """Run one session for a subject from their profile (``kneeaan session``).
+
+    Mode, preset, p_a, p_s, R_th and adaptation come from the subject's profile unless
+    ``request`` overrides them; the mode's calibrations must be present.
+
+    Raises
+    ------
+    ProfileError
+        The subject has no profile.
+    NotCalibratedError
+        The mode needs a calibration the profile lacks.
+    ConfigError
+        Bad option (no virtual subject on the simulator, ...).
+    """
+    from kneeaan.control.law import law_config_from_profiles
+    from kneeaan.control.presets import describe_differences
+    from kneeaan.storage import ProfileStore
+
+    store = ProfileStore(home)
+    profile = store.load_subject(request.subject_id)
+    device = store.load_device(missing_ok=True)
+    mode = request.mode or profile.controller.mode
+    preset = request.preset or profile.controller.preset
+    profile.require_calibrations(mode, device)
+    law_config = law_config_from_profiles(profile, device, mode=mode, preset=preset,
+                                          overrides=_overrides(request))
+
+    sim_attrs: dict[str, Any] | None = None
+    virtual: dict[str, Any] | None = None
+    virtual_name = request.virtual_subject or profile.virtual_subject
+    if request.backend == "sim":
+        from kneeaan.hardware.sim import load_virtual_subject
+
+        if virtual_name is None:
+            raise ConfigError(
+                f"the simulator needs a virtual subject: subject {request.subject_id!r} has "
+                "none in its profile; pass --virtual-subject NAME|FILE (built in: "
+                "paper-S1, paper-S2, paper-S3)")
+        subject = load_virtual_subject(virtual_name)
+        virtual = subject.model_dump(mode="json")
+        sim_attrs = {"virtual_subject": virtual, "name": subject.name}
+    elif request.faults:
+        raise ConfigError("--sim-fault needs the simulator backend 'sim', "
+                          f"got backend {request.backend!r}")
+    backend = BackendSpec(
+        kind=request.backend, emg=request.emg, condition=request.condition, seed=request.seed,
+        virtual_subject=virtual,
+        faults=tuple(f for f in request.faults if f.kind in BACKEND_FAULTS))
+
+    rate_hz = getattr(law_config, "rate_hz", 500.0)
+    loop = (loop or LoopSettings()).model_copy(update={"paced": request.paced,
+                                                         "rate_hz": rate_hz})
+    reference = getattr(law_config, "reference", None)
+    plan = SessionPlan.single(request.condition, request.duration_s, reference=reference)
+    differences = describe_differences(law_config)
+    attrs = {
+        "kneeaan_version": __version__,
+        "subject_id": request.subject_id,
+        "mode": mode,
+        "condition": request.condition,
+        "backend": request.backend,
+        "emg": request.emg,
+        "preset": preset,
+        "preset_differences": differences,
+        "config": law_config.model_dump(mode="json"),
+        "profile": profile.model_dump(mode="json"),
+        "ground_truth": bool(profile.ground_truth),
+        "virtual_subject": virtual_name or "",
+        "seed": request.seed,
+        "sim_faults": [f"{f.kind}@{f.at_s:g}" for f in request.faults],
+    }
+    log_path = store.new_session_path(request.subject_id, f"{mode}-{request.condition}")
+    return run_session(plan, law_config=law_config, log_path=log_path, attrs=attrs,
+                       backend=backend, loop=loop, sim_attrs=sim_attrs, on_update=on_update,
+                       handle_signals=handle_signals)
+
+
+def dominant_mode(record) -> str:
+    """Name of the mode a tick record is in: ``safe-stop``, ``passive``, ``assist``, ``safety``."""
+    flags = int(record["flags"])
+    if flags & Flag.SAFE_STOP:
+        return "safe-stop"
+    if flags & Flag.SOFT_START:
+        return "soft-start"
+    mu_a, mu_s = float(record["mu_a"]), float(record["mu_s"])
+    passive = 1.0 - mu_a - mu_s
+    return ("passive", "assist", "safety")[int(np.argmax([passive, mu_a, mu_s]))]
