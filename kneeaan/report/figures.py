@@ -62,7 +62,7 @@ def tracking_figure(entries: list[ReportEntry]) -> Figure:
             ax = axes[i, j]
             prof = cycle_profile(e.control[key], phase)
             x = prof.phase * e.period_s
-            _band(ax, x, prof, "C0", key)
+            _band(ax, x, prof, "C0", ylabel.split(" (")[0].split(",")[0])
             if key == "theta":
                 ref = cycle_profile(e.control["theta_ref"], phase)
                 ax.plot(x, ref.mean, "k--", lw=1.0, label="θr")
