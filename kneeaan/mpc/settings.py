@@ -60,7 +60,8 @@ class MpcSettings(FrozenModel):
     qp_solver: Literal["qrqp"] = "qrqp"
     qp_dual_inf_tol: float = Field(1e-6, gt=0, description="qrqp dual_inf_tol")
     qp_constr_viol_tol: float = Field(1e-8, gt=0, description="qrqp constr_viol_tol")
-    qp_max_iter: int = Field(1000, ge=1, description="qrqp iteration limit")
+    qp_max_iter: int = Field(
+        1000, ge=1, description="qrqp iteration limit (cold solves need hundreds)")
     qp_violation_tol: float = Field(
         1e-6, gt=0, description="largest QP bound/constraint residual accepted after a solve"
     )

@@ -265,6 +265,9 @@ class MpcSolver:
             target = 1 - source
             limit = settings.max_iterations
         iterations = 1
+        if rc != 0 and self._current is not None:
+            rc = self._retry_without_duals(self._current, shift)
+            target = 0
         out = self._sets[target]
         info = out.info
         converged = limit == 1
@@ -273,6 +276,9 @@ class MpcSolver:
                 converged = True
                 break
             rc = run(self._from[(target, "same")])
+            if rc != 0:
+                rc = self._retry_without_duals(target, False)
+                target = 1
             target = 1 - target
             out = self._sets[target]
             info = out.info
@@ -303,6 +309,19 @@ class MpcSolver:
             self._ticks_since_good = 0
             return result
         return self._failed(status, iterations, solve_time, info)
+
+    def _retry_without_duals(self, source: int, shift: bool) -> int:
+        """Re-solve a failed QP from the same primal point with zero multipliers.
+
+        qrqp can cycle on a degenerate warm-started active set (an exact-penalty corner:
+        a state bound, its slack and a torque bound active together); a cold dual start
+        usually resolves it. The result lands in set 0.
+        """
+        src = self._sets[source]
+        self._cold.w_new[:] = src.w_shift if shift else src.w_new
+        self._cold.lam_w_new[:] = 0.0
+        self._cold.lam_g_new[:] = 0.0
+        return self._engine.run(self._from_cold)
 
     def _failed(self, status: MpcStatus, iterations: int, solve_time: float,
                 info: np.ndarray) -> MpcResult:

@@ -6,8 +6,7 @@ Gauss–Newton Hessian), solve the QP in the step with ``qrqp`` warm-started fro
 multipliers, take the full step. One call is a real-time iteration; repeated calls on the
 unshifted outputs converge to the NLP's solution. The outputs also carry the solution
 shifted forward by one control period (the warm start of the next tick) and diagnostics,
-so a tick is
-one call of generated C.
+so a tick is one call of generated C.
 
 ``info`` entries (``INFO_*``): the paper's cost at ``w_new`` (unscaled), the largest
 residual of the QP's constraints and bounds at its solution, the largest state-bound slack,
