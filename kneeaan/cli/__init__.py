@@ -24,9 +24,11 @@ app = typer.Typer(
 
 # One module per command group; each defines ``register(app)``.
 _COMMAND_MODULES: tuple[str, ...] = (
+    "kneeaan.cli.bench",
     "kneeaan.cli.simulate",
     "kneeaan.cli.subject",
     "kneeaan.cli.report",
+    "kneeaan.cli.session",
     "kneeaan.cli.devices",
     "kneeaan.cli.emg_stream",
 )
