@@ -242,7 +242,7 @@ class HorizonSettings(FrozenModel):
     """
 
     strategy: HorizonStrategy = "extrapolate"
-    slope_window_s: float = Field(0.05, gt=0, description="slope window, s")
+    slope_window_s: float = Field(0.02, gt=0, description="slope window, s")
     clip_nm: float | None = Field(None, gt=0, description="prediction limit, N·m")
 
 
