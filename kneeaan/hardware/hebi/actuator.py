@@ -34,6 +34,41 @@ _ACK_TIMEOUT_MS = 200
 _FIRST_FEEDBACK_TIMEOUT_MS = 500
 
 
+def device_fault_from_states(
+    *,
+    mstop: int | None,
+    temperature: int | None,
+    position_limit: int | None,
+    effort_limit: int | None,
+) -> str | None:
+    """Map HEBI's feedback states to a ``JointFeedback.device_fault``.
+
+    Parameters
+    ----------
+    mstop, temperature, position_limit, effort_limit : int or None
+        Raw values of ``mstop_state``, ``temperature_state``, ``position_limit_state``
+        and ``effort_limit_state``; None = not reported.
+
+    Returns
+    -------
+    str or None
+        The first that applies: ``"m-stop"`` (M-stop pressed), ``"temperature"`` (output
+        limited or disabled by heat), ``"position-limit"`` (at or beyond a firmware position
+        limit: the firmware is overriding the command, and those limits sit outside the
+        joint limits), ``"effort-limit"`` (beyond a firmware effort limit); None otherwise.
+        ``Uninitialized`` limit states (never inside the limits since boot) are not faults.
+    """
+    if mstop == MSTOP_TRIGGERED:
+        return "m-stop"
+    if temperature is not None and temperature != TEMPERATURE_NORMAL:
+        return "temperature"
+    if position_limit in (LIMIT_BELOW, LIMIT_AT_LOWER, LIMIT_AT_UPPER, LIMIT_ABOVE):
+        return "position-limit"
+    if effort_limit in (LIMIT_BELOW, LIMIT_ABOVE):
+        return "effort-limit"
+    return None
+
+
 class HebiActuator:
     """``Actuator`` on one HEBI module.
 
@@ -238,19 +273,16 @@ class HebiActuator:
 
     def _fault_of(self, fbk) -> str | None:
         present = self._presence.reported
-        if present(fbk, "MstopState") and fbk.mstop_state[0] == MSTOP_TRIGGERED:
-            return "m-stop"
-        if present(fbk, "TemperatureState") and fbk.temperature_state[0] != TEMPERATURE_NORMAL:
-            return "temperature"
-        if present(fbk, "PositionLimitState") and fbk.position_limit_state[0] in (
-            LIMIT_BELOW, LIMIT_AT_LOWER, LIMIT_AT_UPPER, LIMIT_ABOVE
-        ):
-            return "position-limit"
-        if present(fbk, "EffortLimitState") and fbk.effort_limit_state[0] in (
-            LIMIT_BELOW, LIMIT_ABOVE
-        ):
-            return "effort-limit"
-        return None
+
+        def state(field_name: str, attribute: str) -> int | None:
+            return int(getattr(fbk, attribute)[0]) if present(fbk, field_name) else None
+
+        return device_fault_from_states(
+            mstop=state("MstopState", "mstop_state"),
+            temperature=state("TemperatureState", "temperature_state"),
+            position_limit=state("PositionLimitState", "position_limit_state"),
+            effort_limit=state("EffortLimitState", "effort_limit_state"),
+        )
 
     def read(self) -> JointFeedback:
         """Return the newest feedback without blocking.

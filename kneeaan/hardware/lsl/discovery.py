@@ -80,7 +80,7 @@ def resolve_stream(settings: LslSettings):
             "'kneeaan emg-stream') and check lsl.name/lsl.type/lsl.source_id "
             "('kneeaan devices' lists what is visible)"
         )
-    unique = {(i.source_id() or i.uid()): i for i in found}
+    unique = {i.uid(): i for i in found}  # one outlet may answer on several interfaces
     if len(unique) > 1:
         names = ", ".join(f"{i.name()}@{i.hostname()} (source_id={i.source_id()!r})"
                           for i in unique.values())

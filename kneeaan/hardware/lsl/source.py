@@ -64,6 +64,8 @@ class LslEmgSource:
         Factor to mV per selected channel (after ``open()``).
     stream_name, channel_labels, sync_offset_s
         What the stream declared.
+    lost : bool
+        liblsl reported the stream lost (stale until the source is reopened).
     """
 
     n_channels = 2
@@ -86,6 +88,7 @@ class LslEmgSource:
         self._empty_t = np.zeros(0)
         self._empty_samples = np.zeros((0, 2))
         self.samples_received = 0
+        self.lost = False
 
     # -- set-up -------------------------------------------------------------------------
 
@@ -105,7 +108,9 @@ class LslEmgSource:
         inlet = pylsl.StreamInlet(
             found,
             max_buflen=settings.buffer_s,
-            recover=True,
+            # liblsl's silent recovery re-resolves and re-synchronises inside a pull, which
+            # blocked a tick for 1.3 s in a test: a lost stream stays lost (stale) instead.
+            recover=False,
             processing_flags=pylsl.proc_clocksync | pylsl.proc_dejitter,
         )
         info = inlet.info(timeout=settings.resolve_timeout_s)
@@ -131,6 +136,9 @@ class LslEmgSource:
         self.rate_hz = rate
         self._raw = np.zeros((settings.max_samples_per_read, n_stream), dtype=inlet.np_dtype)
         inlet.open_stream(timeout=settings.resolve_timeout_s)
+        # With proc_clocksync the first pull waits (~0.6 s here) for liblsl's first clock
+        # offset; fetch it now so that no tick ever blocks on it.
+        inlet.time_correction(timeout=settings.resolve_timeout_s)
         self._inlet = inlet
         if self._own_clock:
             self._clock.start()
@@ -171,13 +179,19 @@ class LslEmgSource:
             )
         return scale_to_mv(unit, f"{where} channel {index}")
 
+    @property
+    def lsl_to_session_s(self) -> float:
+        """Added to a (clock-synchronised) LSL timestamp gives session time, s."""
+        return self._lsl_to_session_s
+
     # -- the tick -----------------------------------------------------------------------
 
     def read(self) -> EmgChunk:
         """Every sample that arrived since the last call (up to ``max_samples_per_read``).
 
         Never blocks. ``stale`` is True once nothing has arrived for
-        ``settings.stale_timeout_s`` (or the stream was lost).
+        ``settings.stale_timeout_s``, and for good once liblsl reports the stream lost
+        (its source went away; it is not silently reconnected mid-session).
         """
         if self._inlet is None:
             raise ConfigError("LslEmgSource.read() before open()")
@@ -189,13 +203,14 @@ class LslEmgSource:
                 as_numpy=True,
             )
         except self._pylsl.util.LostError:
+            self.lost = True
             stamps = self._empty_t
         now = time.monotonic()
         k = len(stamps)
         if k:
             self._last_arrival_s = now
             self.samples_received += k
-        stale = now - self._last_arrival_s > self.settings.stale_timeout_s
+        stale = self.lost or now - self._last_arrival_s > self.settings.stale_timeout_s
         if k == 0:
             return EmgChunk(self._empty_t, self._empty_samples, stale)
         t_s = stamps + self._lsl_to_session_s
@@ -205,5 +220,7 @@ class LslEmgSource:
     def close(self) -> None:
         """Close the inlet."""
         if self._inlet is not None:
-            self._inlet.close_stream()
-            self._inlet = None
+            try:
+                self._inlet.close_stream()
+            finally:
+                self._inlet = None
