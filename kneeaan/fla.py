@@ -210,9 +210,16 @@ class ModeDetector:
         self._gain = np.array([[s[0]] for s in self._sig] + [[self._g_scale]])
         self._offset = np.array([[s[0] * s[1]] for s in self._sig] + [[self._g_scale * g.c]])
         self._z = np.empty((5, n))
+        self._z_tau, self._z_vel = self._z[:2], self._z[2:]
         self._f = np.empty((5, n))
+        self._f_sig, self._f_gauss = self._f[:4], self._f[4]
+        self._z_sig, self._z_gauss = self._z[:4], self._z[4]
+        # products f_τ[i]·f_θ̇[j]: τ rows (N, P) × θ̇ rows (N, P, Z), as persistent views
         self._prod = np.empty((2, 3, n))
-        # μA, μS as weighted sums of the six products f_τ[i]·f_θ̇[j], θ̇ order (N, P, Z)
+        self._prod_flat = self._prod.reshape(6, n)
+        self._f_tau_b = self._f[0:2, None, :]
+        self._f_vel_b = self._f[None, 2:5, :]
+        # μA, μS as weighted sums of the six products, θ̇ order (N, P, Z)
         self._rules = np.array([[1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
                                 [0.0, 1.0, 1.0, 1.0, 0.0, 1.0]])
         self._mu = np.empty((2, n))
@@ -250,21 +257,22 @@ class ModeDetector:
         theta_dot_ref : ndarray, shape (N,)
             θ̇r over the horizon, rad/s.
         """
-        z, f = self._z, self._f
-        z[:2] = tau_h_hat
-        z[2:] = theta_dot_ref
+        z = self._z
+        np.copyto(self._z_tau, tau_h_hat)
+        np.copyto(self._z_vel, theta_dot_ref)
         np.multiply(z, self._gain, out=z)
         np.subtract(z, self._offset, out=z)
-        expit(z[:4], out=f[:4])
-        np.square(z[4], out=f[4])
-        np.negative(f[4], out=f[4])
-        np.exp(f[4], out=f[4])
-        # products f_τ[i]·f_θ̇[j]: τ rows (N, P) × θ̇ rows (N, P, Z)
-        np.multiply(f[0:2, None, :], f[None, 2:5, :], out=self._prod)
-        np.dot(self._rules, self._prod.reshape(6, -1), out=self._mu)
-        np.clip(self._mu, 0.0, 1.0, out=self._mu)
+        expit(self._z_sig, out=self._f_sig)
+        g = self._f_gauss
+        np.square(self._z_gauss, out=g)
+        np.negative(g, out=g)
+        np.exp(g, out=g)
+        np.multiply(self._f_tau_b, self._f_vel_b, out=self._prod)
+        np.dot(self._rules, self._prod_flat, out=self._mu)
+        # clip to [0, 1]: the products are ≥ 0 already, and with μ ≤ 1 and pA, pS ≥ 0, m ≤ 1
+        np.minimum(self._mu, 1.0, out=self._mu)
         m = self.mode_weight
         np.dot(self._penalties, self._mu, out=m)
         np.subtract(1.0, m, out=m)
-        np.clip(m, 0.0, 1.0, out=m)
+        np.maximum(m, 0.0, out=m)
         return m

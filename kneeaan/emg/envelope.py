@@ -366,9 +366,13 @@ class EnvelopeFilter:
         np.abs(buf, out=buf)
         _sos_kernel(self._lp, buf, self._zi_lp)
         latest = self.latest
+        finite = True
         for ch in range(self.n_channels):
-            latest[ch] = buf[ch, k - 1]
-        if not all(math.isfinite(v) for v in latest):
+            value = float(buf[ch, k - 1])
+            latest[ch] = value
+            if not math.isfinite(value):
+                finite = False
+        if not finite:
             self._zi_bp.fill(0.0)
             self._zi_lp.fill(0.0)
         return buf
