@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
-from kneeaan import __version__
 from kneeaan.config import CONDITIONS, FrozenModel
 from kneeaan.control.flags import Flag
 from kneeaan.control.plan import Segment, SessionPlan, parse_segment_message, segment_message
@@ -443,7 +442,6 @@ def run_subject_session(
     plan = SessionPlan.single(request.condition, request.duration_s, reference=reference)
     differences = describe_differences(law_config)
     attrs = {
-        "kneeaan_version": __version__,
         "subject_id": request.subject_id,
         "mode": mode,
         "condition": request.condition,

@@ -28,9 +28,10 @@ QUIET_LOOP = dict(realtime_priority=0, cpu=None)  # tests must not take a CPU fr
 @pytest.fixture(scope="module")
 def home(tmp_path_factory):
     root = tmp_path_factory.mktemp("home")
-    with pytest.raises(SystemExit) as done:
+    try:
         cli_main(["--home", str(root), "subject", "new", "S1", "--from-virtual", "paper-S1"])
-    assert done.value.code in (0, None)
+    except SystemExit as done:
+        assert done.code in (0, None)
     return root
 
 
@@ -139,18 +140,18 @@ def _stop_checks(log, *, cause_kind):
     return t_stop
 
 
-@pytest.mark.parametrize("kind, cause", [
-    ("encoder-nan", "encoder-fault"),
-    ("joint-limit", "state-limit"),
-    ("solver-failure", "mpc-fallback-exhausted"),
-    ("overrun", "mpc-fallback-exhausted"),
+@pytest.mark.parametrize("kind, cause, latency_s", [
+    ("encoder-nan", "encoder-fault", 0.01),
+    ("joint-limit", "state-limit", 0.6),  # the push needs time to drive the leg there
+    ("solver-failure", "mpc-fallback-exhausted", 0.05),  # ≤ k fallback ticks first
+    ("overrun", "mpc-fallback-exhausted", 0.05),
 ])
-def test_fault_ends_in_safe_stop(home, kind, cause):
+def test_fault_ends_in_safe_stop(home, kind, cause, latency_s):
     result = _subject_run(home, mode="aan", condition="R", duration_s=2.0,
                           faults=(SimFault(kind=kind, at_s=1.2),))
     log = read_session_log(result.log_path)
     t_stop = _stop_checks(log, cause_kind=cause)
-    assert 1.2 - 1e-9 <= t_stop < 1.3
+    assert 1.2 - 1e-9 <= t_stop <= 1.2 + latency_s
     assert not result.completed
     assert log.attrs["sim_faults"] == [f"{kind}@1.2"]
     if kind in ("solver-failure", "overrun"):

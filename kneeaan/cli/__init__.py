@@ -29,6 +29,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "kneeaan.cli.subject",
     "kneeaan.cli.report",
     "kneeaan.cli.session",
+    "kneeaan.cli.calibrate",
     "kneeaan.cli.devices",
     "kneeaan.cli.emg_stream",
 )

@@ -448,7 +448,8 @@ class RealtimeLoop:
         paced = settings.paced
         heartbeat_timeout_ns = round(settings.heartbeat_timeout_s * 1e9)
         late_ns = round(settings.late_tolerance_s * 1e9)
-        overrun_s = settings.overrun_fraction * period_s
+        # Unpaced there is no real time to be late for: compute time is recorded, never a fault.
+        overrun_s = settings.overrun_fraction * period_s if paced else float("inf")
         window = [0] * settings.burst_window_ticks
         window_sum = 0
         burst_count = settings.burst_count

@@ -1,0 +1,150 @@
+"""``kneeaan session`` on the command line: bad input, --json, SIGTERM and SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneeaan.cli import main as cli_main
+from kneeaan.control.flags import Flag
+from kneeaan.storage import read_session_log
+
+RATE = 500.0
+
+
+def _kneeaan(home, *args):
+    try:
+        cli_main(["--home", str(home), *args])
+    except SystemExit as done:
+        return done.code or 0
+    return 0
+
+
+@pytest.fixture(scope="module")
+def home(tmp_path_factory):
+    root = tmp_path_factory.mktemp("home")
+    assert _kneeaan(root, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
+    assert _kneeaan(root, "subject", "new", "RAW") == 0  # no calibration at all
+    return root
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--subject", "S1", "--mode", "turbo"], "'mode'"),
+    (["--subject", "S1", "--mode", "aan", "--condition", "XX"], "'condition'"),
+    (["--subject", "NOBODY", "--mode", "passive"], "NOBODY"),
+    (["--subject", "S1", "--mode", "passive", "--duration", "0"], "--duration"),
+    (["--subject", "S1", "--mode", "passive", "--duration", "-3"], "--duration"),
+    (["--subject", "S1", "--mode", "passive", "--sim-fault", "encoder-nan"], "--sim-fault"),
+    (["--subject", "S1", "--mode", "passive", "--sim-fault", "meteor@2"], "--sim-fault"),
+    (["--subject", "S1", "--mode", "passive", "--preset", "fast"], "'preset'"),
+    (["--subject", "RAW", "--mode", "aan", "--virtual-subject", "paper-S1"], "calibration"),
+    (["--subject", "S1", "--mode", "passive", "--virtual-subject", "paper-S9"], "paper-S9"),
+])
+def test_bad_input_exits_2_with_one_line(home, capsys, args, needle):
+    before = sorted(home.rglob("*.h5"))
+    assert _kneeaan(home, "session", *args, "--fast", "--json") == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert needle in lines[0] and "Traceback" not in captured.err
+    assert sorted(home.rglob("*.h5")) == before  # nothing written
+
+
+def test_json_prints_log_path_and_summary(home, capsys):
+    code = _kneeaan(home, "session", "--subject", "S1", "--mode", "aan", "--condition", "EA",
+                    "--duration", "4", "--fast", "--json")
+    out = capsys.readouterr().out
+    assert code == 0
+    payload = json.loads(out)  # stdout is exactly one JSON object
+    log_path = Path(payload["log_path"])
+    assert log_path.is_file() and log_path.parent == home / "subjects" / "S1" / "sessions"
+    summary = payload["summary"]
+    for phase in ("extension", "flexion"):
+        err = summary["phases"][phase]["tracking_error_rad"]
+        assert err["q1"] <= err["median"] <= err["q3"]
+        assert 0.0 <= summary["phases"][phase]["r_h"] <= 1.0
+        assert summary["phases"][phase]["rms_mu_a"] >= 0.0
+    # Extension assist: μA in the extension phase exceeds μA in flexion.
+    assert summary["phases"]["extension"]["rms_mu_a"] > summary["phases"]["flexion"]["rms_mu_a"]
+    assert summary["deadline_misses"] == 0  # unpaced: no deadlines
+    assert payload["rows"] == payload["ticks"] == read_session_log(log_path).n_ticks
+
+
+def _spawn_session(home, duration_s, extra=()):
+    env = {**os.environ, "KNEEAAN_HOME": str(home)}
+    return subprocess.Popen(
+        [sys.executable, "-m", "kneeaan", "session", "--subject", "S1", "--mode", "passive",
+         "--duration", str(duration_s), "--realtime", "--json", *extra],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_rows(home, before, min_rows, timeout_s=90.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        new = sorted(set(home.rglob("*.h5")) - before)
+        if new:
+            try:
+                if read_session_log(new[0]).n_ticks >= min_rows:
+                    return new[0]
+            except Exception:  # noqa: BLE001 - the writer may not have the layout yet
+                pass
+        time.sleep(0.1)
+    raise AssertionError("the session log did not grow in time")
+
+
+def test_sigterm_gives_a_closed_valid_log(home):
+    before = set(home.rglob("*.h5"))
+    proc = _spawn_session(home, 60)
+    try:
+        path = _wait_for_rows(home, before, 400)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode in (0, 1), err
+    payload = json.loads(out)
+    log = read_session_log(path)
+    assert Path(payload["log_path"]) == path and log.complete
+    kinds = [e[1] for e in log.events]
+    assert "signal" in kinds and "estop" in kinds and "stopped" in kinds
+    assert payload["rows"] == payload["ticks"] == log.n_ticks
+    assert log.n_ticks < 60 * RATE / 2
+    assert log.control["flags"][-1] & Flag.SAFE_STOP and log.control["tau_e"][-1] == 0.0
+
+
+def test_sigkill_of_the_supervisor_stops_the_controller_and_keeps_the_log(home):
+    before = set(home.rglob("*.h5"))
+    proc = _spawn_session(home, 60)
+    try:
+        path = _wait_for_rows(home, before, 1000)
+        proc.send_signal(signal.SIGKILL)
+        # The controller (a grandchild) still holds stderr: it closes when it exits.
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    report = re.search(r"supervisor heartbeat lost at tick (\d+); (.*)safe stop complete=(\w+)",
+                       err)
+    assert report, err
+    tick_lost = int(report.group(1))
+    assert report.group(3) == "True"
+    log = read_session_log(path)  # still a valid file, though never closed
+    assert not log.complete
+    rows = log.n_ticks
+    # The supervisor died heartbeat_timeout (0.5 s) before the controller noticed: at most
+    # 0.5 s of what ran before the kill is missing from the log.
+    ticks_at_kill = tick_lost - 0.5 * RATE
+    assert rows >= ticks_at_kill - 0.5 * RATE - 10
+    assert rows <= tick_lost
+    np.testing.assert_array_equal(log.control["t"], np.arange(rows) * (1 / RATE))

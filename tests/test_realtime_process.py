@@ -1,0 +1,155 @@
+"""The controller process through its handle: build errors, commands, heartbeats."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from kneeaan.control.flags import Flag
+from kneeaan.control.law import LawConfig
+from kneeaan.control.plan import SessionPlan
+from kneeaan.control.realtime import (
+    BackendSpec,
+    Command,
+    ControllerProcess,
+    ControllerSpec,
+    LoopSettings,
+    State,
+    parse_sim_fault,
+)
+from kneeaan.errors import ConfigError, NotCalibratedError
+from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
+
+SUBJECT = load_virtual_subject("paper-S1")
+
+
+def _spec(duration_s=30.0, mode="passive", paced=True, **loop):
+    knee = PAPER_EXO + SUBJECT.limb_params() if mode != "pd" else None
+    # Wide timing budgets: this file tests commands and heartbeats, not the machine's load.
+    cfg = LawConfig(mode=mode, preset="safe", knee=knee, safety={"solve_budget_s": 1.0})
+    loop = {"burst_count": 1000, "burst_window_ticks": 1000, **loop}
+    return ControllerSpec(
+        law=cfg.model_dump(mode="json"),
+        backend=BackendSpec(virtual_subject=SUBJECT.model_dump(mode="json")),
+        plan=SessionPlan.single("R", duration_s),
+        loop=LoopSettings(paced=paced, realtime_priority=0, cpu=None, **loop))
+
+
+def _drain_until_done(proc, *, beat=True, timeout_s=20.0, on_records=None):
+    records, events = [], []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if beat:
+            proc.beat()
+        chunk = proc.drain_records()
+        if len(chunk):
+            records.append(chunk)
+            if on_records is not None:
+                on_records(np.concatenate(records))
+        events.extend(proc.drain_events())
+        if proc.state in (State.DONE, State.FAILED) and proc.join(0.01) is not None:
+            break
+        time.sleep(0.01)
+    records.append(proc.drain_records())
+    events.extend(proc.drain_events())
+    return np.concatenate(records), events
+
+
+def test_build_error_reaches_the_supervisor_with_its_type():
+    cfg = LawConfig(mode="aan", preset="safe", knee=PAPER_EXO)  # aan needs an HTE model
+    spec = ControllerSpec(law=cfg.model_dump(mode="json"), plan=SessionPlan.single("R", 1.0),
+                          backend=BackendSpec(virtual_subject=SUBJECT.model_dump(mode="json")))
+    proc = ControllerProcess(spec)
+    try:
+        proc.start()
+        with pytest.raises(NotCalibratedError, match="hte|HTE"):
+            proc.wait_ready(timeout_s=120)
+        assert proc.state == State.FAILED
+    finally:
+        proc.join(5)
+        proc.close()
+
+
+def test_commands_change_parameters_and_stop_early():
+    proc = ControllerProcess(_spec(duration_s=30.0))
+    sent = {}
+
+    def on_records(records):
+        if "p_a" not in sent and len(records) > 100:
+            sent["p_a"] = proc.send(Command.SET_P_A, 0.25)
+            sent["bad"] = proc.send(Command.SET_P_S, 7.0)
+        if "stop" not in sent and len(records) > 300:
+            sent["stop"] = proc.send(Command.STOP)
+            sent["stop_tick"] = int(records[-1]["tick"])
+
+    try:
+        proc.start()
+        proc.wait_ready(timeout_s=120)
+        proc.go()
+        records, events = _drain_until_done(proc, on_records=on_records)
+    finally:
+        proc.join(5)
+        proc.close()
+    kinds = [e[1] for e in events]
+    assert sent["p_a"] and sent["stop"]
+    assert any(k == "parameter" and "p_a" in m for _, k, m in events)
+    assert "command-rejected" in kinds  # p_s = 7 is outside [0, 1]
+    assert "stop-requested" in kinds and "stopped" in kinds
+    # It stopped long before the planned 30 s, right after the command (plus the ramp).
+    assert len(records) < sent["stop_tick"] + 200
+    np.testing.assert_array_equal(records["tick"], np.arange(len(records)))
+    assert records["flags"][-1] & Flag.SAFE_STOP
+    assert records["tau_e"][-1] == 0.0
+
+
+def test_lost_supervisor_heartbeat_makes_the_controller_stop_safely():
+    proc = ControllerProcess(_spec(duration_s=30.0, heartbeat_timeout_s=0.3))
+    stopped_beating = {}
+    try:
+        proc.start()
+        proc.wait_ready(timeout_s=120)
+        proc.go()
+        deadline = time.monotonic() + 10
+        records = []
+        while time.monotonic() < deadline:  # beat for ~0.5 s of ticks, then fall silent
+            chunk = proc.drain_records()
+            if len(chunk):
+                records.append(chunk)
+            n = sum(len(c) for c in records)
+            if n < 250:
+                proc.beat()
+            elif "tick" not in stopped_beating:
+                stopped_beating["tick"] = n
+            if proc.state == State.DONE:
+                break
+            time.sleep(0.01)
+        assert proc.join(10) == 0
+        records.append(proc.drain_records())
+        events = proc.drain_events()
+        records = np.concatenate(records)
+    finally:
+        proc.close()
+    assert any(k == "estop" and "heartbeat" in m for _, k, m in events)
+    lost = records["flags"] & Flag.HEARTBEAT_LOST != 0
+    first = int(np.argmax(lost))
+    # Detected about 0.3 s (150 ticks) after the last beat, not before.
+    assert 100 <= first - stopped_beating["tick"] <= 400
+    assert records["tau_e"][-1] == 0.0 and records["flags"][-1] & Flag.SAFE_STOP
+
+
+@pytest.mark.parametrize("text, match", [
+    ("encoder-nan", "KIND@SECONDS"),
+    ("warp-drive@1", "kind"),
+    ("emg-dropout@soon", "not a number"),
+    ("overrun@-1", ">= 0"),
+])
+def test_malformed_sim_fault_is_a_config_error(text, match):
+    with pytest.raises(ConfigError, match=match):
+        parse_sim_fault(text)
+
+
+def test_sim_fault_parses():
+    fault = parse_sim_fault("joint-limit@2.5")
+    assert (fault.kind, fault.at_s) == ("joint-limit", 2.5)
