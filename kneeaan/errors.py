@@ -39,6 +39,13 @@ class HardwareError(KneeaanError, RuntimeError):
     """An actuator or EMG device is absent, unreachable or reports a fault."""
 
 
+class DeviceNotFoundError(HardwareError):
+    """An actuator or EMG stream named in the configuration is not there (exit code 2:
+    a cable, a power switch or a name in the device profile to fix; nothing has run)."""
+
+    exit_code = 2
+
+
 class SafetyFault(KneeaanError, RuntimeError):
     """A fault detected by the safety supervisor that ended a trial."""
 

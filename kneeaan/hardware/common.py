@@ -1,20 +1,13 @@
-"""Pieces shared by the hardware backends: the session clock and the device-absent error."""
+"""Pieces shared by the hardware backends: the session clock (and, re-exported, the
+device-absent error of ``kneeaan.errors``)."""
 
 from __future__ import annotations
 
 import time
 
-from kneeaan.errors import HardwareError
+from kneeaan.errors import DeviceNotFoundError
 
-
-class DeviceNotFoundError(HardwareError):
-    """An actuator or EMG stream named in the configuration is not on the network.
-
-    It is answered like bad input (exit code 2, one line): the person has to fix a cable, a
-    power switch or a name in the device profile, and nothing has run yet.
-    """
-
-    exit_code = 2
+__all__ = ["DeviceNotFoundError", "SessionClock"]
 
 
 class SessionClock:
