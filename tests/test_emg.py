@@ -240,13 +240,26 @@ def test_check_window_verdicts():
     assert v.channels[1].faults == SignalFault.FLAT and not v.hte_usable
 
     clipped = clean.copy()
+    clipped[:, 0] *= 20.0  # a strong contraction, several mV
     level = 0.4 * np.abs(clipped[:, 0]).max()
     clipped[:, 0] = np.clip(clipped[:, 0], -level, level)
+    assert level > 0.5
     v = check_window(clipped, FS)
     assert v.channels[0].faults == SignalFault.SATURATED and v.channels[0].saturated_fraction > 0.01
-    v = check_window(clean, FS, SignalCheckSettings(saturation_mv=0.9 * np.abs(clean).max()))
-    assert v.channels[0].faults & SignalFault.SATURATED or v.channels[1].faults & \
-        SignalFault.SATURATED
+    # with the amplifier range known
+    rail = 0.5 * np.abs(clean).max()
+    known = SignalCheckSettings(saturation_mv=rail)
+    v = check_window(np.clip(clean, -rail, rail), FS, known)
+    assert all(ch.faults == SignalFault.SATURATED for ch in v.channels)
+    assert check_window(clean, FS, SignalCheckSettings(saturation_mv=10 * rail)).hte_usable
+    stuck = np.full_like(clean, rail)  # electrode overload: every sample at the range
+    assert check_window(stuck, FS, known).channels[0].faults == SignalFault.SATURATED
+    assert check_window(stuck, FS).channels[0].faults == SignalFault.FLAT
+    # a small signal quantised to a few levels hits its maximum often: not clipping
+    lsb = 0.4 * clean.std()
+    quantised = np.round(clean / lsb) * lsb
+    assert len(np.unique(quantised[:, 0])) < 15
+    assert check_window(quantised, FS).hte_usable
 
     nan = clean.copy()
     nan[100, 0] = np.inf
@@ -318,7 +331,7 @@ def test_real_emg_envelope_behaves():
     for subject in ("S02", "S14", "S18", "S19"):
         raw = data[f"{subject}_emg_vl_bf"].astype(float) * 1e-3  # µV as recorded → mV
         force = data[f"{subject}_force_vl"].astype(float)
-        for start in range(0, raw.shape[0] - 500, 2000):
+        for start in range(0, raw.shape[0] - 500, 500):  # no false alarm on real EMG
             assert check_window(raw[start:start + 500], 2000.0).hte_usable, (subject, start)
         env = envelope(raw, 2000.0, causal=True)
         assert np.isfinite(env).all()

@@ -50,11 +50,21 @@ class SignalCheckSettings(FrozenModel):
     flat_ptp_mv : float
         A channel whose peak-to-peak amplitude in the window is below this is flat, mV.
     saturation_mv : float or None
-        Amplifier range, mV: samples with ``|x| ≥ 0.999·saturation_mv`` count as clipped.
-        None: samples within 0.1 % of the window's own largest ``|x|`` count (a clipped
-        signal sits on a plateau; a natural one reaches its maximum once).
+        Amplifier range, mV: samples with ``|x| ≥ 0.999·saturation_mv`` count as clipped,
+        and a flat line at the range is saturated, not flat. None: samples within 0.1 % of
+        the window's own largest ``|x|`` count (a clipped signal sits on a plateau; a
+        natural one reaches its maximum once or, quantised, a few times), and the window's
+        crest factor must also be below ``saturation_crest``.
     saturation_fraction : float
         Fraction of clipped samples above which the channel is saturated.
+    saturation_crest : float
+        Without a known range: largest ``max|x| / RMS`` of a saturated window. Clipping
+        flattens the peaks (crest ≈ 1–2); unclipped EMG has 3–5 over a 0.25 s window.
+    saturation_min_mv : float
+        Without a known range: a plateau below this amplitude is not clipping, mV. A
+        converter quantises a near-silent channel to a few levels, which then recur at the
+        window's maximum with a crest factor near 2.5 (seen on real 12-bit recordings);
+        amplifier rails lie at millivolts.
     mains_hz : float or None
         Mains frequency (50 or 60 Hz); None disables the mains check.
     mains_fraction : float
@@ -69,6 +79,8 @@ class SignalCheckSettings(FrozenModel):
     flat_ptp_mv: float = Field(1e-3, ge=0, description="flat-line peak-to-peak, mV")
     saturation_mv: float | None = Field(None, gt=0, description="amplifier range, mV")
     saturation_fraction: float = Field(0.01, gt=0, le=1, description="clipped fraction")
+    saturation_crest: float = Field(2.5, gt=1, description="crest factor of clipped EMG")
+    saturation_min_mv: float = Field(0.5, ge=0, description="smallest clipping level, mV")
     mains_hz: float | None = Field(50.0, gt=0, description="mains frequency, Hz")
     mains_fraction: float = Field(0.5, gt=0, le=1, description="mains variance fraction")
     stale_after_s: float = Field(0.05, gt=0, description="staleness limit, s")
@@ -129,9 +141,16 @@ def _window_stats(x: np.ndarray, settings: SignalCheckSettings,
     n = x.shape[0]
     ptp = x.max(axis=0) - x.min(axis=0)
     absx = np.abs(x)
-    level = (0.999 * settings.saturation_mv if settings.saturation_mv is not None
-             else 0.999 * absx.max(axis=0))
-    clipped = np.count_nonzero(absx >= level, axis=0) / n
+    if settings.saturation_mv is not None:
+        clipped = np.count_nonzero(absx >= 0.999 * settings.saturation_mv, axis=0) / n
+    else:
+        peak = absx.max(axis=0)
+        clipped = np.count_nonzero(absx >= 0.999 * peak, axis=0) / n
+        rms = np.sqrt((x * x).mean(axis=0))
+        # a natural crest factor means the plateau is quantisation, not clipping
+        real_plateau = (peak < settings.saturation_crest * rms) & (
+            peak >= settings.saturation_min_mv)
+        clipped = np.where(real_plateau, clipped, 0.0)
     if basis is None:
         mains = np.full(x.shape[1], np.nan)
     else:
@@ -166,7 +185,8 @@ def _faults(ptp, clipped, mains, settings: SignalCheckSettings) -> list[int]:
     for p, c, m in zip(ptp, clipped, mains, strict=True):
         f = 0
         if p < settings.flat_ptp_mv:
-            f |= _FLAT
+            # stuck at the amplifier's range (all samples clipped) is saturation
+            f |= _SATURATED if settings.saturation_mv is not None and c >= 1.0 else _FLAT
         elif c >= settings.saturation_fraction:
             f |= _SATURATED
         if m > settings.mains_fraction:
