@@ -19,6 +19,7 @@ from kneeaan.hardware.sim.behaviour import Behaviour
 from kneeaan.hardware.sim.device import PAPER_EXO, JointSensors, Plant, SimActuator
 from kneeaan.hardware.sim.emg_synth import EmgSynthesizer
 from kneeaan.hardware.sim.faults import ScheduledFault, make_fault
+from kneeaan.hardware.sim.fluctuation import SlowFluctuation
 from kneeaan.hardware.sim.muscles import MuscleModel, emg_gains_mv
 from kneeaan.hardware.sim.settings import SimulatorSettings
 from kneeaan.hardware.sim.subjects import VirtualSubject
@@ -95,7 +96,9 @@ class SimBackend:
         dt = settings.dt_s
         self.plant_params = PAPER_EXO if subject is None else PAPER_EXO + subject.limb_params()
         self._plant = Plant(self.plant_params, settings)
-        emg_seed, sensor_seed, behaviour_seed = np.random.SeedSequence(self.seed).spawn(3)
+        emg_seed, sensor_seed, behaviour_seed, electrode_seed = np.random.SeedSequence(
+            self.seed
+        ).spawn(4)
         self.actuator = SimActuator(settings.torque_limit_nm)
         self.emg = SimEmgSource(settings.timing.emg_rate_hz, settings.emg_stale_timeout_s)
         self._synth = EmgSynthesizer(
@@ -108,6 +111,7 @@ class SimBackend:
         if subject is None:
             self._muscles = None
             self._behaviour = None
+            self._emg_drift = None
             self.emg_gains_mv = np.zeros(N_EMG_CHANNELS)
         else:
             self._muscles = MuscleModel(subject.muscles, dt)
@@ -116,6 +120,11 @@ class SimBackend:
                 tuple(self._state.tolist()),
             )
             self.emg_gains_mv = emg_gains_mv(subject)
+            self._emg_drift = SlowFluctuation(
+                subject.muscles.emg_variability_time_constant_s, dt,
+                np.random.default_rng(electrode_seed), N_EMG_CHANNELS,
+            )
+        self._emg_scale = self.emg_gains_mv.copy()
         self._faults: list[ScheduledFault] = []
         self._tick = 0
         self._opened = False
@@ -161,7 +170,11 @@ class SimBackend:
             theta, theta_dot = float(self._state[0]), float(self._state[1])
             self._behaviour.feel(theta, theta_dot)
             intended = self._behaviour.step(self.condition)
-            self._muscles.step(self._muscles.drives_for_torque(intended))
+            self._muscles.step(self._muscles.drives_for_torque(intended), theta_dot)
+            variability = self.subject.muscles.emg_amplitude_variability
+            self._emg_scale = self.emg_gains_mv * np.maximum(
+                0.0, 1.0 + variability * self._emg_drift.step()
+            )
         self._emit_emg(t_start, velocity_start, activation_start)
 
     def show_reference(self, theta_ref: float, theta_dot_ref: float) -> None:
@@ -251,6 +264,6 @@ class SimBackend:
         disturbance = None
         if self._fault_active("emg-saturation", t_start):
             disturbance = np.full((k, N_EMG_CHANNELS), 2.0 * self.settings.emg.amplifier_range_mv)
-        raw = self._synth.synthesize(activation * self.emg_gains_mv, velocity, disturbance)
+        raw = self._synth.synthesize(activation * self._emg_scale, velocity, disturbance)
         if not self._fault_active("emg-dropout", t_start):
             self.emg._deliver(t, raw)

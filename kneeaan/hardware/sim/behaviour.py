@@ -10,8 +10,9 @@ visual reaction time and feel the leg's motion with a proprioceptive delay.
 - ``ER`` / ``FR``: resisting in the extension / flexion phase: pushing against the motion,
   engaged while they see the reference move in that direction or feel the leg move so.
 
-The effort is shaped smoothly (``tanh`` of the velocity driving it), fluctuates slowly
-(people are not constant), is limited in strength and ramps at a finite rate.
+Flexion efforts are scaled by the flexion:extension strength ratio. The effort is shaped
+smoothly (``tanh`` of the velocity driving it), fluctuates slowly (people are not
+constant), is limited in strength and ramps at a finite rate.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import math
 
 import numpy as np
 
+from kneeaan.hardware.sim.fluctuation import SlowFluctuation
 from kneeaan.hardware.sim.subjects import BehaviourParams
 
 #: For each condition: (kind, direction) with direction +1 = extension, −1 = flexion.
@@ -78,12 +80,9 @@ class Behaviour:
     ) -> None:
         self.params = params
         self._dt = dt_s
-        self._rng = rng
         self._seen = _DelayLine(int(round(params.reaction_time_s / dt_s)), (math.nan, math.nan))
         self._felt = _DelayLine(int(round(params.proprioceptive_delay_s / dt_s)), initial_state)
-        self._variability = 0.0
-        self._var_decay = math.exp(-dt_s / params.variability_time_constant_s)
-        self._var_kick = math.sqrt(1.0 - self._var_decay**2)
+        self._variability = SlowFluctuation(params.variability_time_constant_s, dt_s, rng)
         peak = max(params.assist_peak_torque_nm, params.resist_peak_torque_nm)
         self._max_step_nm = peak / params.rise_time_s * dt_s
         self.intended_torque_nm = 0.0
@@ -123,12 +122,11 @@ class Behaviour:
 
     def step(self, condition: str) -> float:
         """Update the intention for this tick; returns the intended net torque, N·m."""
-        self._variability = (
-            self._var_decay * self._variability
-            + self._var_kick * float(self._rng.standard_normal())
-        )
+        variability = float(self._variability.step()[0])
         target = self._target_torque(condition)
-        target *= max(0.0, 1.0 + self.params.effort_variability * self._variability)
+        if target < 0:
+            target *= self.params.flexion_strength_ratio
+        target *= max(0.0, 1.0 + self.params.effort_variability * variability)
         change = min(self._max_step_nm, max(-self._max_step_nm, target - self.intended_torque_nm))
         self.intended_torque_nm += change
         return self.intended_torque_nm

@@ -61,7 +61,17 @@ class Plant:
         for _ in range(settings.substeps):
             stop = end_stop_torque(state[0], state[1], settings)
             state = rk4_step(state, tau_e, tau_other + stop, params, h, 1)
-        self._step = ca.Function("sim_plant_tick", [x, tau_e, tau_other], [state])
+        self._function = ca.Function("sim_plant_tick", [x, tau_e, tau_other], [state])
+        # Evaluate through casadi's buffer interface: preallocated arrays, no conversions.
+        self._x = np.zeros(2)
+        self._tau_e = np.zeros(1)
+        self._tau_other = np.zeros(1)
+        self._x_next = np.zeros(2)
+        self._buffer, self._trigger = self._function.buffer()
+        self._buffer.set_arg(0, memoryview(self._x))
+        self._buffer.set_arg(1, memoryview(self._tau_e))
+        self._buffer.set_arg(2, memoryview(self._tau_other))
+        self._buffer.set_res(0, memoryview(self._x_next))
 
     def step(self, state: np.ndarray, tau_e: float, tau_other: float) -> np.ndarray:
         """State ``[θ, θ̇]`` one tick later under torques held over the tick.
@@ -75,7 +85,11 @@ class Plant:
         tau_other : float
             Human plus external torque, N·m.
         """
-        return self._step(state, tau_e, tau_other).full().ravel()
+        self._x[:] = state
+        self._tau_e[0] = tau_e
+        self._tau_other[0] = tau_other
+        self._trigger()
+        return self._x_next.copy()
 
 
 class JointSensors:

@@ -4,7 +4,8 @@ Channel 0 is the extensor (vastus medialis), channel 1 the flexor (biceps femori
 neural drive ``u`` sets the (electrical) activation ``a`` through first-order dynamics
 with separate activation and deactivation time constants; the EMG shows ``a``; the torque
 follows ``a`` after the electromechanical delay, through the nonlinear relation
-``f(a) = (e^{A·a} − 1)/(e^A − 1)``, so a linear HTE fits only approximately.
+``f(a) = (e^{A·a} − 1)/(e^A − 1)`` scaled by a force–velocity factor (less torque while
+the muscle shortens, more while it is stretched), so a linear HTE fits only approximately.
 
 The EMG amplitude per unit activation is chosen so that a linear fit of envelope → torque
 over the subject's working range gives the subject's HTE gains ``a1``, ``a2``.
@@ -38,6 +39,16 @@ def activation_for_fraction(fraction, shape: float):
     return np.log1p(y * math.expm1(shape)) / shape
 
 
+def _fraction(activation: float, shape: float) -> float:
+    """Scalar ``torque_fraction`` (the per-tick path)."""
+    return math.expm1(shape * activation) / math.expm1(shape)
+
+
+def _activation(fraction: float, shape: float) -> float:
+    """Scalar ``activation_for_fraction`` (the per-tick path)."""
+    return math.log1p(min(1.0, max(0.0, fraction)) * math.expm1(shape)) / shape
+
+
 def linear_fit_slope(shape: float, max_activation: float, n: int = 401) -> float:
     """Least-squares slope of ``f(a)`` against ``a`` over ``a ∈ [0, max_activation]``.
 
@@ -53,21 +64,24 @@ def emg_gains_mv(subject: VirtualSubject) -> np.ndarray:
     """EMG envelope (mV, mean rectified) at full activation for the two channels.
 
     Chosen so that ``torque ≈ a1·env0 + a2·env1`` in the least-squares sense over each
-    muscle's working range (up to the larger of the subject's assist and resist peaks).
+    muscle's working range (up to the larger of the subject's assist and resist peaks,
+    times the flexion strength ratio for the flexor), at zero velocity.
 
     Returns
     -------
     ndarray, shape (2,)
         [extensor, flexor] gain, mV per unit activation.
     """
-    m = subject.muscles
-    peak = max(subject.behaviour.assist_peak_torque_nm, subject.behaviour.resist_peak_torque_nm)
+    m, b = subject.muscles, subject.behaviour
+    peak = max(b.assist_peak_torque_nm, b.resist_peak_torque_nm)
     gains = []
-    for max_torque, hte_gain in (
-        (m.extensor_max_torque_nm, subject.hte.a1),
-        (m.flexor_max_torque_nm, -subject.hte.a2),
+    for max_torque, hte_gain, working_peak in (
+        (m.extensor_max_torque_nm, subject.hte.a1, peak),
+        (m.flexor_max_torque_nm, -subject.hte.a2, peak * b.flexion_strength_ratio),
     ):
-        working = float(activation_for_fraction(min(1.0, peak / max_torque), m.torque_shape))
+        working = float(
+            activation_for_fraction(min(1.0, working_peak / max_torque), m.torque_shape)
+        )
         slope_nm = max_torque * linear_fit_slope(m.torque_shape, max(working, 0.05))
         gains.append(slope_nm / hte_gain)
     return np.array(gains)
@@ -96,21 +110,32 @@ class MuscleModel:
             activation_for_fraction(flex_rest_fraction / self._max[1], params.torque_shape)
         )
         self.rest_drive = np.array([ext_rest, flex_rest])
+        self._rest_fraction = torque_fraction(self.rest_drive, params.torque_shape)
         self.activation = self.rest_drive.copy()
         self._delay_ticks = int(round(params.electromechanical_delay_s / dt_s))
         self._delay_line = np.tile(self.activation, (self._delay_ticks + 1, 1))
         self._head = 0
+        self.tau_h = 0.0
 
     @property
     def delayed_activation(self) -> np.ndarray:
         """Activation ``electromechanical_delay_s`` ago: what makes the torque now."""
         return self._delay_line[(self._head + 1) % len(self._delay_line)]
 
-    @property
-    def tau_h(self) -> float:
-        """Net muscle torque at the knee now, N·m (positive = extension)."""
-        torques = self._max * torque_fraction(self.delayed_activation, self.params.torque_shape)
-        return float(torques[0] - torques[1])
+    def torque(self, theta_dot: float) -> float:
+        """Net muscle torque at the knee, N·m (positive = extension), at joint velocity
+        ``theta_dot`` (rad/s; extension shortens the extensor and stretches the flexor).
+
+        The force–velocity factor acts on the voluntary part only (above the resting
+        tone), so a relaxed leg has exactly zero muscle torque at any velocity.
+        """
+        p = self.params
+        effect = p.force_velocity_gain * math.tanh(theta_dot / p.force_velocity_scale_rad_s)
+        fraction = torque_fraction(self.delayed_activation, p.torque_shape)
+        voluntary = fraction - self._rest_fraction
+        ext = self._max[0] * (self._rest_fraction[0] + voluntary[0] * (1.0 - effect))
+        flex = self._max[1] * (self._rest_fraction[1] + voluntary[1] * (1.0 + effect))
+        return float(ext - flex)
 
     def drives_for_torque(self, tau_intended_nm: float) -> np.ndarray:
         """Neural drives [extensor, flexor] that aim for a net torque, with co-contraction.
@@ -122,28 +147,23 @@ class MuscleModel:
         agonist = 0 if tau_intended_nm >= 0 else 1
         antagonist = 1 - agonist
         magnitude = abs(tau_intended_nm)
-        first_guess = float(
-            activation_for_fraction(magnitude / self._max[agonist], p.torque_shape)
-        )
+        max_agonist = float(self._max[agonist])
+        first_guess = _activation(magnitude / max_agonist, p.torque_shape)
         drive = np.empty(2)
         drive[antagonist] = max(self.rest_drive[antagonist], p.co_contraction * first_guess)
-        antagonist_torque = self._max[antagonist] * float(
-            torque_fraction(drive[antagonist], p.torque_shape)
-        )
+        antagonist_torque = self._max[antagonist] * _fraction(drive[antagonist], p.torque_shape)
         drive[agonist] = max(
             self.rest_drive[agonist],
-            float(
-                activation_for_fraction(
-                    (magnitude + antagonist_torque) / self._max[agonist], p.torque_shape
-                )
-            ),
+            _activation((magnitude + antagonist_torque) / max_agonist, p.torque_shape),
         )
         return drive
 
-    def step(self, drive: np.ndarray) -> None:
-        """Advance the activation dynamics by one tick toward ``drive`` (each in [0, 1])."""
+    def step(self, drive: np.ndarray, theta_dot: float) -> None:
+        """Advance the activation dynamics by one tick toward ``drive`` (each in [0, 1]) and
+        update ``tau_h`` (N·m, held over the next tick) at joint velocity ``theta_dot``."""
         a = self.activation
         alpha = np.where(drive > a, self._alpha_up, self._alpha_down)
         self.activation = a + alpha * (np.clip(drive, 0.0, 1.0) - a)
         self._head = (self._head + 1) % len(self._delay_line)
         self._delay_line[self._head] = self.activation
+        self.tau_h = self.torque(theta_dot)

@@ -77,6 +77,16 @@ class MuscleParams(FrozenModel):
         Fraction of the agonist's drive that reaches the antagonist.
     rest_activation : float
         Resting tone of the extensor; the flexor's tone balances it (zero net torque).
+    force_velocity_gain : float
+        Force–velocity effect: the torque falls by up to this fraction while the muscle
+        shortens fast and rises by as much while it is stretched (eccentric), 1.
+    force_velocity_scale_rad_s : float
+        Joint velocity at which 76 % (tanh(1)) of that effect is reached, rad/s.
+    emg_amplitude_variability : float
+        Relative RMS of a slow fluctuation of each channel's EMG amplitude for the same
+        activation (the electrode sees one muscle of a group; skin contact, sweat), 1.
+    emg_variability_time_constant_s : float
+        Correlation time of that fluctuation, s.
     """
 
     activation_time_constant_s: float = Field(0.015, gt=0)
@@ -87,6 +97,10 @@ class MuscleParams(FrozenModel):
     flexor_max_torque_nm: float = Field(32.0, gt=0)
     co_contraction: float = Field(0.15, ge=0, lt=1)
     rest_activation: float = Field(0.01, ge=0, lt=0.2)
+    force_velocity_gain: float = Field(0.3, ge=0, lt=1)
+    force_velocity_scale_rad_s: float = Field(1.0, gt=0)
+    emg_amplitude_variability: float = Field(0.2, ge=0, le=0.5)
+    emg_variability_time_constant_s: float = Field(1.5, gt=0)
 
 
 class BehaviourParams(FrozenModel):
@@ -99,7 +113,10 @@ class BehaviourParams(FrozenModel):
     proprioceptive_delay_s : float
         Delay with which the person feels the leg's motion, s.
     assist_peak_torque_nm, resist_peak_torque_nm : float
-        Torque the person aims for when assisting / resisting, N·m.
+        Extension torque the person aims for when assisting / resisting, N·m.
+    flexion_strength_ratio : float
+        Flexion efforts are this fraction of extension efforts (the hamstring:quadriceps
+        strength ratio, ~0.5–0.6), 1.
     rise_time_s : float
         Time to ramp from zero to the peak torque (rate limit), s.
     velocity_scale_rad_s : float
@@ -117,6 +134,7 @@ class BehaviourParams(FrozenModel):
     proprioceptive_delay_s: float = Field(0.05, ge=0.0, le=0.2)
     assist_peak_torque_nm: float = Field(12.0, ge=0)
     resist_peak_torque_nm: float = Field(16.0, ge=0)
+    flexion_strength_ratio: float = Field(0.55, gt=0, le=1.5)
     rise_time_s: float = Field(0.25, gt=0)
     velocity_scale_rad_s: float = Field(0.25, gt=0)
     position_gain_per_s: float = Field(2.0, ge=0)
@@ -178,15 +196,15 @@ def _paper_subject(name, sex, age, height, weight, limb, hte, muscles, behaviour
 _PAPER = {
     "paper-S1": _paper_subject(
         "paper-S1", "male", 27, 188, 85, (0.4315, 0.1676, 14.256), (0.181, 206.2, -90.5),
-        (47.0, 34.0), (0.18, 13.0, 18.0),
+        (47.0, 34.0), (0.18, 14.0, 20.0),
     ),
     "paper-S2": _paper_subject(
         "paper-S2", "female", 22, 155, 53, (0.1927, 0.1534, 7.5008), (0.127, 163.8, -110.1),
-        (29.0, 21.0), (0.20, 10.0, 13.0),
+        (29.0, 21.0), (0.20, 10.0, 14.0),
     ),
     "paper-S3": _paper_subject(
         "paper-S3", "male", 27, 179, 65, (0.3060, 0.1575, 10.595), (0.204, 181.7, -132.8),
-        (36.0, 26.0), (0.22, 11.0, 15.0),
+        (36.0, 26.0), (0.22, 12.0, 17.0),
     ),
 }
 
