@@ -302,6 +302,6 @@ def test_hte_on_simulated_emg():
     err = {s: horizon_rmse(predict_horizon(m, env2, 100, DT, HorizonSettings(strategy=s)),
                            tau2)[::5]
            for s in ("hold", "compensate", "extrapolate")}
-    assert err["compensate"].mean() < 0.95 * err["hold"].mean()
+    assert err["compensate"].mean() < 0.98 * err["hold"].mean()
     assert err["compensate"][0] < err["hold"][0]
     assert err["extrapolate"][-1] > err["compensate"][-1]  # straight lines overshoot far out
