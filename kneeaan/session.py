@@ -385,11 +385,14 @@ def run_subject_session(
     loop: LoopSettings | None = None,
     on_update: Callable[[LiveSnapshot], None] | None = None,
     handle_signals: bool = True,
+    session_runner: Callable | None = None,
 ) -> SessionResult:
     """Run one session for a subject from their profile (``kneeaan session``).
 
     Mode, preset, p_a, p_s, R_th and adaptation come from the subject's profile unless
     ``request`` overrides them; the mode's calibrations must be present.
+    ``session_runner`` (same signature as :func:`run_session`, default that function) runs
+    the session, e.g. :func:`kneeaan.inprocess.run_session_in_process` for studies.
 
     Raises
     ------
@@ -457,9 +460,10 @@ def run_subject_session(
         "sim_faults": [f"{f.kind}@{f.at_s:g}" for f in request.faults],
     }
     log_path = store.new_session_path(request.subject_id, f"{mode}-{request.condition}")
-    return run_session(plan, law_config=law_config, log_path=log_path, attrs=attrs,
-                       backend=backend, loop=loop, sim_attrs=sim_attrs, on_update=on_update,
-                       handle_signals=handle_signals)
+    runner = session_runner or run_session
+    return runner(plan, law_config=law_config, log_path=log_path, attrs=attrs,
+                  backend=backend, loop=loop, sim_attrs=sim_attrs, on_update=on_update,
+                  handle_signals=handle_signals)
 
 
 def dominant_mode(record) -> str:

@@ -32,6 +32,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "kneeaan.cli.calibrate",
     "kneeaan.cli.devices",
     "kneeaan.cli.emg_stream",
+    "kneeaan.cli.run",
 )
 
 
