@@ -62,7 +62,8 @@ def test_bad_input_exits_2_with_one_line(home, capsys, args, needle):
 
 def test_json_prints_log_path_and_summary(home, capsys):
     code = _kneeaan(home, "session", "--subject", "S1", "--mode", "aan", "--condition", "EA",
-                    "--duration", "4", "--fast", "--json")
+                    "--duration", "4", "--fast", "--json", "--preset", "paper", "--p-a",
+                    "0.3", "--adaptation")
     out = capsys.readouterr().out
     assert code == 0
     payload = json.loads(out)  # stdout is exactly one JSON object
@@ -77,7 +78,15 @@ def test_json_prints_log_path_and_summary(home, capsys):
     # Extension assist: μA in the extension phase exceeds μA in flexion.
     assert summary["phases"]["extension"]["rms_mu_a"] > summary["phases"]["flexion"]["rms_mu_a"]
     assert summary["deadline_misses"] == 0  # unpaced: no deadlines
-    assert payload["rows"] == payload["ticks"] == read_session_log(log_path).n_ticks
+    log = read_session_log(log_path)
+    assert payload["rows"] == payload["ticks"] == log.n_ticks
+    assert log_path.name.endswith("-aan-EA.h5")
+    # The root attributes state the preset, what differs from it, and the ground truth.
+    attrs = log.attrs
+    assert attrs["preset"] == "paper" and attrs["mode"] == "aan"
+    assert bool(attrs["ground_truth"]) and attrs["virtual_subject"] == "paper-S1"
+    assert attrs["config"]["p_a"] == 0.3
+    assert attrs["preset_differences"]["adaptation"] == {"preset": False, "value": True}
 
 
 def _spawn_session(home, duration_s, extra=()):
@@ -127,7 +136,7 @@ def test_sigkill_of_the_supervisor_stops_the_controller_and_keeps_the_log(home):
     before = set(home.rglob("*.h5"))
     proc = _spawn_session(home, 60)
     try:
-        path = _wait_for_rows(home, before, 1000)
+        path = _wait_for_rows(home, before, 600)
         proc.send_signal(signal.SIGKILL)
         # The controller (a grandchild) still holds stderr: it closes when it exits.
         _, err = proc.communicate(timeout=30)
@@ -148,3 +157,28 @@ def test_sigkill_of_the_supervisor_stops_the_controller_and_keeps_the_log(home):
     assert rows >= ticks_at_kill - 0.5 * RATE - 10
     assert rows <= tick_lost
     np.testing.assert_array_equal(log.control["t"], np.arange(rows) * (1 / RATE))
+
+
+def test_live_view_renders_the_tick_and_the_progress():
+    import io
+
+    from rich.console import Console
+
+    from kneeaan.cli.live import LiveView
+    from kneeaan.control.record import RECORD_DTYPE
+    from kneeaan.session import LiveSnapshot
+
+    record = np.zeros((), RECORD_DTYPE)
+    record["theta"], record["theta_ref"], record["tau_e"] = 0.612, 0.655, 7.25
+    record["mu_a"], record["mu_s"], record["mode_weight"] = 0.8, 0.05, 0.6
+    buffer = io.StringIO()
+    console = Console(file=buffer, width=100, force_terminal=False)
+    with LiveView(console, "S1 · aan · EA") as view:
+        view.update(LiveSnapshot(record=record[()], elapsed_s=6.0, total_s=24.0, mode="aan",
+                                 counters={"ticks": 3000, "late_ticks": 2},
+                                 recent_events=((5.5, "emg-fault", "EMG stale"),),
+                                 stopping=False))
+    text = buffer.getvalue()
+    for needle in ("0.612", "0.655", "-0.043", "7.25", "0.80", "aan → assist",
+                   "2 of 3000", "emg-fault", "6.0 s / 24.0 s"):
+        assert needle in text, (needle, text)

@@ -147,21 +147,21 @@ def _stop_checks(log, *, cause_kind):
     ("overrun", "mpc-fallback-exhausted", 0.05),
 ])
 def test_fault_ends_in_safe_stop(home, kind, cause, latency_s):
-    result = _subject_run(home, mode="aan", condition="R", duration_s=2.0,
-                          faults=(SimFault(kind=kind, at_s=1.2),))
+    result = _subject_run(home, mode="aan", condition="R", duration_s=1.5,
+                          faults=(SimFault(kind=kind, at_s=0.5),))
     log = read_session_log(result.log_path)
     t_stop = _stop_checks(log, cause_kind=cause)
-    assert 1.2 - 1e-9 <= t_stop <= 1.2 + latency_s
+    assert 0.5 - 1e-9 <= t_stop <= 0.5 + latency_s
     assert not result.completed
-    assert log.attrs["sim_faults"] == [f"{kind}@1.2"]
+    assert log.attrs["sim_faults"] == [f"{kind}@0.5"]
     if kind in ("solver-failure", "overrun"):
         fell_back = log.control["flags"] & Flag.MPC_FALLBACK
-        assert np.any(fell_back[log.control["t"] >= 1.2])  # previous plan first, then stop
+        assert np.any(fell_back[log.control["t"] >= 0.5])  # previous plan first, then stop
     assert any(f["kind"] == cause for f in result.summary["faults"])
 
 
 def test_emg_faults_switch_hte_off_and_session_continues(home):
-    result = _subject_run(home, mode="aan", condition="EA", duration_s=3.0,
+    result = _subject_run(home, mode="aan", condition="EA", duration_s=2.4,
                           faults=(SimFault(kind="emg-dropout", at_s=1.0),
                                   SimFault(kind="emg-saturation", at_s=2.0)))
     log = read_session_log(result.log_path)
@@ -171,25 +171,15 @@ def test_emg_faults_switch_hte_off_and_session_continues(home):
     assert len(emg_events) >= 1 and emg_events[0][0] >= 1.0
     off = (flags & Flag.EMG_FAULT) != 0
     assert off[(t > 1.2) & (t < 1.9)].all()
-    # HTE off → τ̂h = 0 → passive mode (m = 1) while the EMG is faulty.
+    # HTE off → τ̂h = 0 → passive mode: m = 1 (after its rate-limited rise, if any).
     np.testing.assert_array_equal(log.control["tau_h_hat"][off], 0.0)
-    np.testing.assert_array_equal(log.control["mode_weight"][off], 1.0)
+    rise = log.attrs["config"].get("mode_weight_rise_per_s")
+    settled = off & (t >= t[np.argmax(off)] + (1.0 / rise if rise else 0.0))
+    assert settled.sum() > 100
+    np.testing.assert_array_equal(log.control["mode_weight"][settled], 1.0)
     # Before the fault the assisting person's τ̂h was seen.
     assert np.max(np.abs(log.control["tau_h_hat"][(t > 0.2) & (t < 1.0)])) > 0.5
     assert result.end_reason == "end of plan" and result.completed
     assert not log.events_of("encoder-fault")
     limit = log.attrs["config"]["safety"]["tau_limit_nm"]
     assert np.all(np.abs(log.control["tau_e"]) <= limit + 1e-9)
-
-
-def test_root_attrs_state_preset_differences_and_ground_truth(home):
-    result = _subject_run(home, mode="passive", preset="paper", condition="R",
-                          duration_s=0.4, p_a=0.3, adaptation=True)
-    attrs = read_session_log(result.log_path).attrs
-    assert attrs["preset"] == "paper" and attrs["mode"] == "passive"
-    assert attrs["ground_truth"] is True or attrs["ground_truth"] == 1
-    assert attrs["virtual_subject"] == "paper-S1"
-    assert attrs["config"]["p_a"] == 0.3
-    assert "adaptation" in attrs["preset_differences"]
-    assert result.log_path.parent == home / "subjects" / "S1" / "sessions"
-    assert result.log_path.name.endswith("-passive-R.h5")
