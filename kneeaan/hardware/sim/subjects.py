@@ -97,7 +97,7 @@ class MuscleParams(FrozenModel):
     flexor_max_torque_nm: float = Field(32.0, gt=0)
     co_contraction: float = Field(0.15, ge=0, lt=1)
     rest_activation: float = Field(0.01, ge=0, lt=0.2)
-    force_velocity_gain: float = Field(0.3, ge=0, lt=1)
+    force_velocity_gain: float = Field(0.25, ge=0, lt=1)
     force_velocity_scale_rad_s: float = Field(1.0, gt=0)
     emg_amplitude_variability: float = Field(0.2, ge=0, le=0.5)
     emg_variability_time_constant_s: float = Field(1.5, gt=0)
@@ -116,7 +116,7 @@ class BehaviourParams(FrozenModel):
         Extension torque the person aims for when assisting / resisting, N·m.
     flexion_strength_ratio : float
         Flexion efforts are this fraction of extension efforts (the hamstring:quadriceps
-        strength ratio, ~0.5–0.6), 1.
+        strength ratio, ~0.5–0.8), 1.
     rise_time_s : float
         Time to ramp from zero to the peak torque (rate limit), s.
     velocity_scale_rad_s : float
@@ -134,7 +134,7 @@ class BehaviourParams(FrozenModel):
     proprioceptive_delay_s: float = Field(0.05, ge=0.0, le=0.2)
     assist_peak_torque_nm: float = Field(12.0, ge=0)
     resist_peak_torque_nm: float = Field(16.0, ge=0)
-    flexion_strength_ratio: float = Field(0.55, gt=0, le=1.5)
+    flexion_strength_ratio: float = Field(0.65, gt=0, le=1.5)
     rise_time_s: float = Field(0.25, gt=0)
     velocity_scale_rad_s: float = Field(0.25, gt=0)
     position_gain_per_s: float = Field(2.0, ge=0)
@@ -196,15 +196,15 @@ def _paper_subject(name, sex, age, height, weight, limb, hte, muscles, behaviour
 _PAPER = {
     "paper-S1": _paper_subject(
         "paper-S1", "male", 27, 188, 85, (0.4315, 0.1676, 14.256), (0.181, 206.2, -90.5),
-        (47.0, 34.0), (0.18, 14.0, 20.0),
+        (47.0, 34.0), (0.18, 16.0, 17.0),
     ),
     "paper-S2": _paper_subject(
         "paper-S2", "female", 22, 155, 53, (0.1927, 0.1534, 7.5008), (0.127, 163.8, -110.1),
-        (29.0, 21.0), (0.20, 10.0, 14.0),
+        (29.0, 21.0), (0.20, 12.0, 13.0),
     ),
     "paper-S3": _paper_subject(
         "paper-S3", "male", 27, 179, 65, (0.3060, 0.1575, 10.595), (0.204, 181.7, -132.8),
-        (36.0, 26.0), (0.22, 12.0, 17.0),
+        (36.0, 26.0), (0.22, 14.0, 16.0),
     ),
 }
 
