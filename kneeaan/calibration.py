@@ -280,6 +280,9 @@ def trials_from_log(log) -> list[LoggedTrial]:
     if not rate_hz > 0:
         raise DataError(f"{log.path}: root attribute rate_hz is missing or not positive")
     backend = str(log.attrs.get("backend", ""))
+    envelope = np.asarray(control["emg_envelope"], dtype=float)
+    envelope = envelope.reshape(envelope.shape[0], -1) if envelope.size else \
+        np.zeros((t.size, 2))
     starts = [(ts, parse_segment_message(msg)) for ts, kind, msg in log.events
               if kind == "trial-start"]
     ends = [(ts, parse_segment_message(msg)) for ts, kind, msg in log.events
@@ -313,7 +316,7 @@ def trials_from_log(log) -> list[LoggedTrial]:
             tau_e=np.asarray(control["tau_e_measured"][rows], float),
             tau_e_commanded=np.asarray(control["tau_e"][rows], float),
             phase=np.asarray(control["ref_phase"][rows], float),
-            envelope=np.asarray(control["emg_envelope"][rows], float).reshape(rows.size, -1),
+            envelope=envelope[rows],
             cut=cut))
     return trials
 
@@ -436,11 +439,11 @@ def select_identification_trials(trials: Sequence[LoggedTrial], settings: Calibr
     return Selection(tuple(chosen), tuple(issues), tuple(rerun), efforts)
 
 
-def _identify(selection: Selection, settings: CalibrationSettings, step: str
-              ) -> KneeIdentification:
+def _identify(selection: Selection, settings: CalibrationSettings, step: str,
+              file_issues: Sequence[dict] = ()) -> KneeIdentification:
     n = len(selection.trials)
     if n < settings.min_frequencies:
-        problems = "; ".join(i["message"] for i in selection.issues) or "no trials"
+        problems = "; ".join(i["message"] for i in (*file_issues, *selection.issues))
         raise DataError(
             f"calibrate {step}: {n} usable identification trial(s), at least "
             f"{settings.min_frequencies} frequencies are needed ({problems})")
@@ -509,7 +512,7 @@ def analyse_exo(paths: Sequence[str | Path], settings: CalibrationSettings = Cal
     """Identify the exoskeleton from the logs of its trials (no profile written)."""
     trials, issues = read_trials(paths, "exo")
     sel = select_identification_trials(trials, settings, check_effort=False)
-    fit = _identify(sel, settings, "exo")
+    fit = _identify(sel, settings, "exo", issues)
     result = StepResult(step="exo", values=fit.params.as_dict(),
                         fit=_fit_summary(fit, sel.trials), issues=(*issues, *sel.issues),
                         logs=_used_logs(sel.trials))
@@ -530,7 +533,7 @@ def analyse_limb(paths: Sequence[str | Path], exo: KneeParams,
     """
     trials, issues = read_trials(paths, "limb")
     sel = select_identification_trials(trials, settings, check_effort=True)
-    fit = _identify(sel, settings, "limb")
+    fit = _identify(sel, settings, "limb", issues)
     limb = subtract_exoskeleton(fit.params, exo)
     summary = _fit_summary(fit, sel.trials)
     summary["effort_p_mv"] = sel.efforts
@@ -699,6 +702,9 @@ class CalibrationRun:
         always set from ``paced`` and the law configuration.
     handle_signals : bool
         Let Ctrl-C / SIGTERM stop a session safely (main thread only).
+    session_runner : callable or None
+        Runs one session, with :func:`kneeaan.session.run_session`'s signature (None: that
+        function; the virtual study passes :func:`kneeaan.inprocess.run_session_in_process`).
     """
 
     home: Path
@@ -712,6 +718,7 @@ class CalibrationRun:
     on_update: Callable | None = None
     loop: Any = None
     handle_signals: bool = True
+    session_runner: Callable | None = None
     _sessions: int = 0
 
     def __post_init__(self) -> None:
@@ -758,7 +765,8 @@ class CalibrationRun:
         from kneeaan.errors import SafetyFault
 
         try:
-            result = run_session(plan, law_config=law_config, log_path=log_path, attrs=attrs,
+            runner = self.session_runner or run_session
+            result = runner(plan, law_config=law_config, log_path=log_path, attrs=attrs,
                                  backend=backend, loop=loop, sim_attrs=sim_attrs,
                                  on_update=self.on_update, handle_signals=self.handle_signals)
         except SafetyFault as exc:

@@ -1,0 +1,227 @@
+"""``kneeaan calibrate exo|limb|hte|all``: the paper's parametric identification (DESIGN §7).
+
+Thin: the trials, the analysis and the profile writes are ``kneeaan.calibration``'s. Here
+are the options, the operator's prompts and instructions (stderr), the live view and the
+output (a table on stderr, or one JSON object on stdout with ``--json``).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+from rich.prompt import Confirm, Prompt
+from rich.table import Table
+
+from kneeaan.cli.common import app_state, emit_json, stderr_console
+from kneeaan.config import validate
+from kneeaan.errors import ConfigError, KneeaanError
+
+_OPTION_OF_FIELD = {"hte_repetitions": "--repetitions", "trial_min_s": "--trial-duration"}
+
+_BACKEND = typer.Option("sim", "--backend", help="sim|hebi")
+_EMG = typer.Option("sim", "--emg", help="sim|lsl")
+_FROM_LOG = typer.Option(None, "--from-log", help="Re-run the analysis offline on recorded "
+                         "session logs (repeatable); no trial is run.")
+_YES = typer.Option(False, "--yes", "-y", help="Answer every prompt with yes (scripted use).")
+_JSON = typer.Option(False, "--json", help="Print one JSON object (values, fit statistics, "
+                     "issues, profile path) on stdout.")
+_VIRTUAL = typer.Option(None, "--virtual-subject", help="Simulated person: paper-S1|paper-S2|"
+                        "paper-S3 or a TOML file (default: the profile's).")
+_SEED = typer.Option(0, "--seed", help="Simulator seed.")
+_REALTIME = typer.Option(None, "--realtime/--fast", help="Paced in real time or unpaced "
+                         "(default: unpaced on the simulator, real time on hardware).")
+_TRIAL_S = typer.Option(None, "--trial-duration", help="Least length of each identification "
+                        "trial, s (default 20; rounded up to whole cycles).")
+_SUBJECT = typer.Option(..., "--subject", help="Subject ID (needs a profile).")
+_REPETITIONS = typer.Option(None, "--repetitions", help="Cycles per HTE condition (default 6).")
+
+
+def _settings(trial_duration: float | None, repetitions: int | None):
+    from kneeaan.calibration import CalibrationSettings
+
+    data = {}
+    if trial_duration is not None:
+        data["trial_min_s"] = trial_duration
+    if repetitions is not None:
+        data["hte_repetitions"] = repetitions
+    try:
+        return validate(CalibrationSettings, data, "kneeaan calibrate")
+    except ConfigError as err:
+        message = str(err)
+        for name, option in _OPTION_OF_FIELD.items():
+            message = message.replace(f"{name}:", f"{option}:")
+        raise ConfigError(message) from None
+
+
+def _ask(yes: bool):
+    if yes:
+        return lambda question: True
+    return lambda question: Confirm.ask(question, console=stderr_console, default=True)
+
+
+def _notify(message: str) -> None:
+    stderr_console.print(message, highlight=False)
+
+
+def _run(backend: str, emg: str, realtime: bool | None, seed: int, yes: bool, settings,
+         on_update=None):
+    from kneeaan.calibration import CalibrationRun
+
+    return CalibrationRun(home=app_state.home, backend=backend, emg=emg, paced=realtime,
+                          seed=seed, settings=settings, ask=_ask(yes), notify=_notify,
+                          on_update=on_update)
+
+
+def _live(title: str):
+    """A live view on stderr when it is a terminal, else None."""
+    if not sys.stderr.isatty():
+        return None
+    from kneeaan.cli.live import LiveView
+
+    return LiveView(stderr_console, title)
+
+
+def _step(step: str, run, subject: str | None, from_log, virtual_subject: str | None):
+    from kneeaan import calibration
+
+    logs = [Path(p) for p in from_log] if from_log else None
+    view = None if logs is not None else _live(f"calibrate {step}" +
+                                                (f" · {subject}" if subject else ""))
+    if view is not None:
+        run.on_update = view.update
+        view.__enter__()
+    try:
+        if step == "exo":
+            return calibration.calibrate_exo(run, from_logs=logs)
+        if step == "limb":
+            return calibration.calibrate_limb(run, subject, from_logs=logs,
+                                              virtual_subject=virtual_subject)
+        return calibration.calibrate_hte(run, subject, from_logs=logs,
+                                         virtual_subject=virtual_subject)
+    finally:
+        if view is not None:
+            view.__exit__(None, None, None)
+            run.on_update = None
+
+
+def _show(result) -> None:
+    table = Table(title=f"calibrate {result.step}", show_header=False, box=None)
+    table.add_column(style="bold", justify="right")
+    table.add_column()
+    for name, value in result.values.items():
+        if isinstance(value, dict):
+            value = ", ".join(f"{k}={v:.4g}" for k, v in value.items())
+        elif isinstance(value, float):
+            value = f"{value:.5g}"
+        table.add_row(name, str(value))
+    for name in ("rmse_nm", "condition_number", "nrmse", "accuracy", "cv_rmse_nm"):
+        if result.fit.get(name) is not None:
+            table.add_row(name, f"{result.fit[name]:.4g}")
+    for label, rms in result.fit.get("rmse_by_frequency_nm", {}).items():
+        table.add_row(f"residual {label}", f"{rms:.4g} N·m")
+    stderr_console.print(table)
+    for issue in result.issues:
+        stderr_console.print(f"[yellow]issue[/] ({issue['kind']}): {issue['message']}",
+                             highlight=False)
+    stderr_console.print(f"[bold]profile:[/] {result.profile_path}")
+
+
+def _emit(result, json_out: bool) -> None:
+    if json_out:
+        emit_json(result.to_json())
+    else:
+        _show(result)
+
+
+def exo(
+    backend: str = _BACKEND, emg: str = _EMG, from_log: list[str] = _FROM_LOG,
+    yes: bool = _YES, json_out: bool = _JSON, seed: int = _SEED,
+    realtime: bool = _REALTIME, trial_duration: float = _TRIAL_S,
+) -> None:
+    """Identify the exoskeleton alone (J, B, τg) and save them to the device profile."""
+    run = _run(backend, emg, realtime, seed, yes, _settings(trial_duration, None))
+    _emit(_step("exo", run, None, from_log, None), json_out)
+
+
+def limb(
+    subject: str = _SUBJECT, backend: str = _BACKEND, emg: str = _EMG,
+    from_log: list[str] = _FROM_LOG, yes: bool = _YES, json_out: bool = _JSON,
+    virtual_subject: str = _VIRTUAL, seed: int = _SEED, realtime: bool = _REALTIME,
+    trial_duration: float = _TRIAL_S,
+) -> None:
+    """Identify the relaxed subject's limb (combined − exoskeleton) into their profile."""
+    run = _run(backend, emg, realtime, seed, yes, _settings(trial_duration, None))
+    _emit(_step("limb", run, subject, from_log, virtual_subject), json_out)
+
+
+def hte(
+    subject: str = _SUBJECT, backend: str = _BACKEND, emg: str = _EMG,
+    from_log: list[str] = _FROM_LOG, yes: bool = _YES, json_out: bool = _JSON,
+    virtual_subject: str = _VIRTUAL, seed: int = _SEED, realtime: bool = _REALTIME,
+    repetitions: int = _REPETITIONS,
+) -> None:
+    """Calibrate the subject's human torque estimation (HTE) into their profile."""
+    run = _run(backend, emg, realtime, seed, yes, _settings(None, repetitions))
+    _emit(_step("hte", run, subject, from_log, virtual_subject), json_out)
+
+
+_INSTRUCTIONS = {
+    "exo": "Step 1 of 3, exoskeleton: remove the subject; nothing may be attached to the "
+           "exoskeleton.",
+    "limb": "Step 2 of 3, limb: attach the subject. Ask them to relax.",
+    "hte": "Step 3 of 3, human torque estimation: keep the subject attached. They will be "
+           "asked to relax, assist and resist in turn.",
+}
+
+
+def all_steps(
+    subject: str = _SUBJECT, backend: str = _BACKEND, emg: str = _EMG, yes: bool = _YES,
+    json_out: bool = _JSON, virtual_subject: str = _VIRTUAL, seed: int = _SEED,
+    realtime: bool = _REALTIME, trial_duration: float = _TRIAL_S,
+    repetitions: int = _REPETITIONS,
+) -> None:
+    """Walk through exo, limb and HTE calibration in order, with prompts."""
+    from kneeaan.storage import ProfileStore
+
+    ProfileStore(app_state.home).load_subject(subject)  # refuse early: no profile, bad ID
+    run = _run(backend, emg, realtime, seed, yes, _settings(trial_duration, repetitions))
+    results = {}
+    for step in ("exo", "limb", "hte"):
+        while True:
+            _notify(f"[bold]{_INSTRUCTIONS[step]}[/]")
+            if not yes:
+                Prompt.ask("Press Enter to start", console=stderr_console, default="",
+                           show_default=False)
+            try:
+                result = _step(step, run, None if step == "exo" else subject, None,
+                               virtual_subject)
+            except KneeaanError as err:
+                _notify(f"[red]calibrate {step} failed:[/] {err}")
+                if not yes and Confirm.ask(f"Repeat the {step} step?", console=stderr_console,
+                                           default=True):
+                    continue
+                raise
+            if not json_out:
+                _show(result)
+            if not yes and not Confirm.ask(f"Accept the {step} calibration (no: repeat it)?",
+                                           console=stderr_console, default=True):
+                continue
+            results[step] = result.to_json()
+            break
+    if json_out:
+        emit_json({"subject_id": subject, "steps": results,
+                   "profile_path": results["hte"]["profile_path"],
+                   "device_profile_path": results["exo"]["profile_path"]})
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``kneeaan calibrate exo|limb|hte|all`` to the root app."""
+    calibrate_app = typer.Typer(help="Calibration: exoskeleton, limb and HTE identification "
+                                "(paper, Parametric Identification).", no_args_is_help=True)
+    calibrate_app.command("exo")(exo)
+    calibrate_app.command("limb")(limb)
+    calibrate_app.command("hte")(hte)
+    calibrate_app.command("all")(all_steps)
+    app.add_typer(calibrate_app, name="calibrate")
