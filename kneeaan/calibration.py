@@ -26,6 +26,7 @@ truncated, too short or flagged are reported as issues. Too little left is a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -40,7 +41,13 @@ from kneeaan import __version__
 from kneeaan.config import CONDITIONS, FrozenModel
 from kneeaan.control.flags import Flag
 from kneeaan.control.plan import Segment, SessionPlan, parse_segment_message
-from kneeaan.errors import ConfigError, DataError, NotCalibratedError, check_option
+from kneeaan.errors import (
+    ConfigError,
+    DataError,
+    NotCalibratedError,
+    SafetyFault,
+    check_option,
+)
 from kneeaan.identification import (
     HteTrial,
     KneeIdentification,
@@ -588,7 +595,7 @@ def _after_lead_in(tr: LoggedTrial, lead_in_s: float) -> LoggedTrial:
     keep = tr.t >= tr.t_start_s + lead_in_s - 0.5 / tr.rate_hz
     arrays = {name: getattr(tr, name)[keep] for name in
               ("t", "theta", "theta_ref", "tau_e", "tau_e_commanded", "phase", "envelope")}
-    return LoggedTrial(**{**tr.__dict__, **arrays})
+    return dataclasses.replace(tr, **arrays)
 
 
 def _envelope_lowpass(paths: Sequence[str | Path]) -> float:
@@ -762,13 +769,11 @@ class CalibrationRun:
         sim_attrs = None
         if virtual is not None and self.backend == "sim":
             sim_attrs = {"virtual_subject": json.dumps(virtual), "name": virtual_subject.name}
-        from kneeaan.errors import SafetyFault
-
         try:
             runner = self.session_runner or run_session
             result = runner(plan, law_config=law_config, log_path=log_path, attrs=attrs,
-                                 backend=backend, loop=loop, sim_attrs=sim_attrs,
-                                 on_update=self.on_update, handle_signals=self.handle_signals)
+                            backend=backend, loop=loop, sim_attrs=sim_attrs,
+                            on_update=self.on_update, handle_signals=self.handle_signals)
         except SafetyFault as exc:
             if not log_path.exists():
                 raise
@@ -867,7 +872,7 @@ def calibrate_exo(run: CalibrationRun, *, from_logs: Sequence[str | Path] | None
                               for label, rms in fit.rmse_by_label.items()),
         provenance=_provenance(result.logs, _extra(settings, fit, result)))
     path = store.save_device(device.with_exo(calibration))
-    return StepResult(**{**result.__dict__, "profile_path": str(path)})
+    return dataclasses.replace(result, profile_path=str(path))
 
 
 def _extra(settings: CalibrationSettings, fit: KneeIdentification, result: StepResult) -> dict:
@@ -944,7 +949,7 @@ def calibrate_limb(run: CalibrationRun, subject_id: str, *,
         combined=KneeParamsRecord.model_validate(fit.params), rmse_nm=fit.rmse_nm,
         provenance=_provenance(result.logs, extra))
     path = store.save_subject(profile.with_limb(calibration), overwrite=True)
-    return StepResult(**{**result.__dict__, "profile_path": str(path)})
+    return dataclasses.replace(result, profile_path=str(path))
 
 
 def calibrate_hte(run: CalibrationRun, subject_id: str, *,
@@ -994,4 +999,4 @@ def calibrate_hte(run: CalibrationRun, subject_id: str, *,
             "conditions": ",".join(result.fit["conditions"]),
             "w_theta": settings.hte_w_theta, "issues": len(result.issues)}))
     path = store.save_subject(profile.with_hte(calibration), overwrite=True)
-    return StepResult(**{**result.__dict__, "profile_path": str(path)})
+    return dataclasses.replace(result, profile_path=str(path))

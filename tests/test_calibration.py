@@ -23,11 +23,13 @@ from kneeaan.calibration import (
     calibrate_limb,
     identification_plan,
 )
+from kneeaan.control.law import law_config_from_profiles
 from kneeaan.control.plan import Segment, SessionPlan
 from kneeaan.emg import EnvelopeSettings, causal_delay
 from kneeaan.errors import DataError, NotCalibratedError
 from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
 from kneeaan.storage import ProfileStore, SubjectProfile
+from kneeaan.trajectory import SinusoidReference
 
 pytestmark = pytest.mark.slow
 
@@ -203,13 +205,11 @@ def test_voluntary_effort_is_flagged_and_not_used(live, tmp_path):
     settings = _settings()
     run = CalibrationRun(home=home, settings=settings, handle_signals=False)
     profile = store.load_subject(SUBJECT)
-    from kneeaan.control.law import law_config_from_profiles
-
     law = law_config_from_profiles(profile, store.load_device(), mode="pd",
                                    overrides={"pd": {"kp": settings.limb_kp}})
     effort_plan = SessionPlan(segments=(
         Segment(label="limb-0.25Hz", duration_s=8.0,
-                reference=plan_reference(0.25), condition="EA"),))
+                reference=SinusoidReference(frequency_hz=0.25), condition="EA"),))
     effort_log = run.run(effort_plan, law, tmp_path / "effort.h5", step="limb",
                          subject_id=SUBJECT, profile=profile, virtual_subject=VIRTUAL)
     logs = out["steps"]["limb"]["logs"]
@@ -222,12 +222,6 @@ def test_voluntary_effort_is_flagged_and_not_used(live, tmp_path):
     assert result.values == out["steps"]["limb"]["values"]
     with pytest.raises(DataError, match="voluntary effort"):
         analyse_limb([str(effort_log)], exo, settings)
-
-
-def plan_reference(frequency_hz: float):
-    from kneeaan.trajectory import SinusoidReference
-
-    return SinusoidReference(frequency_hz=frequency_hz)
 
 
 def test_live_repeat_of_a_flagged_trial(live, tmp_path, monkeypatch):
