@@ -433,9 +433,17 @@ def run_subject_session(
     elif request.faults:
         raise ConfigError("--sim-fault needs the simulator backend 'sim', "
                           f"got backend {request.backend!r}")
+    options: dict[str, Any] = {
+        "theta_limits_rad": list(law_config.safety.theta_limits_rad),
+        "torque_limit_nm": law_config.safety.tau_limit_nm,
+        "control_rate_hz": law_config.rate_hz,
+    }
+    if request.backend == "hebi":
+        options["joint"] = {"zero_offset_rad": device.zero_offset_rad,
+                            "direction": device.direction}
     backend = BackendSpec(
         kind=request.backend, emg=request.emg, condition=request.condition, seed=request.seed,
-        virtual_subject=virtual,
+        virtual_subject=virtual, options=options,
         faults=tuple(f for f in request.faults if f.kind in BACKEND_FAULTS))
 
     rate_hz = getattr(law_config, "rate_hz", 500.0)

@@ -18,7 +18,6 @@ stamps ``controller_beat_ns`` every tick; the supervisor reports a fault when it
 from __future__ import annotations
 
 import gc
-import importlib
 import multiprocessing
 import os
 import signal
@@ -330,24 +329,16 @@ def build_law(law_config: dict[str, Any], *, paced: bool = True):
 
 def build_backend(spec: BackendSpec):
     """Build (not open) the backend described by ``spec``, with its faults scheduled."""
-    try:
-        factory = importlib.import_module("kneeaan.hardware.factory")
-    except ModuleNotFoundError:
-        factory = None
-    if factory is not None:
-        backend = factory.make_backend(spec)
-    else:  # the hardware factory has not landed: the simulator only
-        if spec.kind != "sim" or spec.emg != "sim":
-            raise ConfigError(f"backend {spec.kind!r}/{spec.emg!r} is not available in this "
-                              "build; allowed: 'sim'/'sim'")
-        from kneeaan.hardware import sim
+    from kneeaan.hardware.factory import make_backend
 
-        settings = sim.SimulatorSettings.model_validate(spec.simulator)
-        subject = (None if spec.virtual_subject is None
-                   else sim.VirtualSubject.model_validate(spec.virtual_subject))
-        backend = sim.SimBackend(settings, subject, condition=spec.condition, seed=spec.seed)
-    for fault in spec.faults:
-        backend.schedule_fault(fault.kind, fault.at_s)
+    backend = make_backend(spec)
+    if spec.faults:
+        schedule = getattr(backend, "schedule_fault", None)
+        if schedule is None:
+            raise ConfigError(f"backend {spec.kind!r}/{spec.emg!r} cannot inject faults; "
+                              "--sim-fault needs the simulator ('sim'/'sim')")
+        for fault in spec.faults:
+            schedule(fault.kind, fault.at_s)
     return backend
 
 
