@@ -1,0 +1,99 @@
+"""``kneeaan study [PROTOCOL]``: a protocol on a virtual cohort, reported beside the paper."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from kneeaan.cli.common import app_state, emit_json, stderr_console
+
+DEFAULT_PROTOCOL = Path(__file__).resolve().parents[2] / "protocols" / "paper-study.toml"
+DEFAULT_SUBJECTS = "paper-S1,paper-S2,paper-S3"
+
+
+def study(
+    protocol: str = typer.Argument(None, metavar="[PROTOCOL.toml]",
+                                   help="Protocol file (default protocols/paper-study.toml)."),
+    preset: str = typer.Option("both", "--preset", help="paper|safe|both: presets of the "
+                               "sessions (calibration is shared)."),
+    workers: int = typer.Option(2, "--workers", help="Processes of the local pool."),
+    scheduler: str = typer.Option(None, "--scheduler", metavar="ADDRESS",
+                                  help="Dask distributed scheduler (tcp://host:8786) instead "
+                                  "of the local pool."),
+    subjects: str = typer.Option(DEFAULT_SUBJECTS, "--subjects", metavar="NAME|FILE,...",
+                                 help="Virtual subjects: built-in names or TOML files, comma "
+                                 "separated."),
+    draw: int = typer.Option(0, "--draw", help="Further subjects drawn around those given."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the draws and of the simulator."),
+    sweep: str = typer.Option(None, "--sweep", metavar="NAME=V1,V2,...",
+                              help="Run the sessions per value of one controller parameter "
+                              "(p_a, p_s, r_th), e.g. p_a=0.2,0.5,0.8."),
+    out: str = typer.Option(None, "--out", help="Report directory (default "
+                            "<home>/studies/<stamp>-<protocol>/)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object (report "
+                                  "paths, cohort numbers, claims)."),
+) -> None:
+    """Run a protocol on a virtual cohort (unpaced, in parallel) and report it."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
+    from kneeaan.errors import ConfigError, check_option
+    from kneeaan.protocol import load_protocol
+    from kneeaan.report.study import build_study_report
+    from kneeaan.storage.paths import unique_stamped_path
+    from kneeaan.study import StudySpec, draw_subjects, load_cohort, parse_sweep, run_study
+
+    check_option("--preset", preset, ("paper", "safe", "both"))
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if seed < 0:
+        raise ConfigError(f"--seed must be >= 0, got {seed}")
+    loaded = load_protocol(protocol or DEFAULT_PROTOCOL)
+    cohort = load_cohort(subjects.split(","))
+    cohort += draw_subjects(cohort, draw, seed)
+    spec = StudySpec(protocol=loaded, subjects=tuple(s.model_dump(mode="json") for s in cohort),
+                     presets=("paper", "safe") if preset == "both" else (preset,), seed=seed,
+                     sweep=parse_sweep(sweep) if sweep else None)
+    if out is None:
+        studies = app_state.home / "studies"
+        studies.mkdir(parents=True, exist_ok=True)
+        out_dir = unique_stamped_path(studies, lambda s: f"{s}-{loaded.name}")
+    else:
+        out_dir = Path(out)
+        if out_dir.exists() and any(out_dir.iterdir()):
+            raise ConfigError(f"--out {out_dir}: directory exists and is not empty; nothing "
+                              "was run")
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=stderr_console, transient=json_out) as bar:
+        task = bar.add_task(f"study {loaded.name}", total=None)
+
+        def progress(done: int, total: int, label: str) -> None:
+            bar.update(task, completed=done, total=total, description=label)
+
+        result = run_study(spec, workers=workers, scheduler=scheduler, progress=progress)
+    report = build_study_report(result, out_dir)
+    payload = {"html_path": str(report.html_path), "json_path": str(report.json_path),
+               "png_paths": [str(p) for p in report.png_paths],
+               "wall_s": result["wall_s"], "sim_s": report.numbers["sim_s"],
+               "claims": report.numbers["claims"], "cohort": report.numbers["cohort"]}
+    if json_out:
+        emit_json(payload)
+        return
+    for p, claims in report.numbers["claims"].items():
+        held = sum(c["holds"] for c in claims)
+        stderr_console.print(f"{p} preset: {held}/{len(claims)} of the paper's claims hold")
+    stderr_console.print(f"{report.numbers['sim_s']:.0f} s simulated in "
+                         f"{result['wall_s']:.1f} s")
+    print(report.html_path)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``kneeaan study`` to the root app."""
+    app.command("study")(study)
