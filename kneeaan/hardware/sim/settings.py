@@ -122,6 +122,11 @@ class SimulatorSettings(FrozenModel):
                 f"substeps × control_rate_hz must be >= 2000 Hz, got "
                 f"{self.substeps} × {self.timing.control_rate_hz:g}"
             )
+        if not self.theta_min_rad < self.theta_max_rad:
+            raise ValueError(
+                f"theta_min_rad must be below theta_max_rad, got {self.theta_min_rad} and "
+                f"{self.theta_max_rad}"
+            )
         if not self.theta_min_rad < self.initial_theta_rad < self.theta_max_rad:
             raise ValueError(
                 f"initial_theta_rad must lie between the end stops "
