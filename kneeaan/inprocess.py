@@ -11,7 +11,8 @@ same HDF5 log, so the ``/control``, ``/emg``, ``/sim`` data and the events are i
 
 Differences from the process version, all outside the numbers: the records are written to
 the log whenever the ring fills (instead of by a draining supervisor), events go straight
-to the log (none can be dropped), there is no live view, and Ctrl-C is not turned into a
+to the log (none can be dropped), no supervisor heartbeat can be lost (a loaded machine
+cannot stop the session), there is no live view, and Ctrl-C is not turned into a
 safe stop (a ``KeyboardInterrupt`` closes the log where it is: there is no person attached).
 """
 
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import time
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,9 @@ from kneeaan.errors import ConfigError
 
 __all__ = ["run_session_in_process"]
 
+#: Supervisor heartbeat of an in-process session: far in the future, never stale.
+_NEVER_STALE_NS = 2**62
+
 #: Capacity of the in-process record ring, s of ticks (drained into the log when full).
 RING_SECONDS = 4.0
 
@@ -44,9 +47,10 @@ RING_SECONDS = 4.0
 class _InProcessLoop(RealtimeLoop):
     """``RealtimeLoop`` whose supervisor side is the same process.
 
-    Only the channel plumbing is replaced: events go straight to a list (and the log), the
-    supervisor heartbeat is stamped every tick, and a full record ring is written to the
-    log instead of waiting for another process to drain it.
+    Only the channel plumbing is replaced: events go straight to a list (and the log), and
+    a full record ring is written to the log instead of waiting for another process to
+    drain it. The supervisor is this very process and cannot be lost: its heartbeat is set
+    in the far future (:data:`_NEVER_STALE_NS`), so no check can find it stale.
     """
 
     def __init__(self, spec: ControllerSpec, law, backend, channel: Channel, writer,
@@ -60,11 +64,6 @@ class _InProcessLoop(RealtimeLoop):
         event = (float(t_s), kind, message)
         self._events.append(event)
         self._writer.add_event(*event)
-
-    def _forward_law_events(self) -> None:
-        self.channel.status["supervisor_beat_ns"] = time.monotonic_ns()
-        for t_s, kind, message in self.law.pop_events():
-            self._event(t_s, kind, message)
 
     def _wait_for_ring_space(self) -> None:
         self.drain_to_log()
@@ -145,7 +144,7 @@ def run_session_in_process(
             if with_sim and sim_attrs:
                 writer.set_sim_attrs(sim_attrs)
             realtime = _InProcessLoop(spec, law, device, channel, writer, events)
-            channel.status["supervisor_beat_ns"] = time.monotonic_ns()
+            channel.status["supervisor_beat_ns"] = _NEVER_STALE_NS
             ticks = realtime.run()
             realtime.drain_to_log()
             channel.status["ticks"] = ticks
