@@ -94,8 +94,8 @@ def test_damping_safe_torque_opposes_velocity_after_the_ramp():
 @pytest.mark.parametrize(
     ("fb", "flag", "kind"),
     [
-        (feedback(0.1, theta=1.4 + 0.31), Flag.STATE_LIMIT, "state-limit"),
-        (feedback(0.1, theta=-0.31), Flag.STATE_LIMIT, "state-limit"),
+        (feedback(0.1, theta=1.4 + 0.16), Flag.STATE_LIMIT, "state-limit"),
+        (feedback(0.1, theta=-0.16), Flag.STATE_LIMIT, "state-limit"),
         (feedback(0.1, theta_dot=-5.1), Flag.STATE_LIMIT, "state-limit"),
         (feedback(0.1, theta=math.nan), Flag.ENCODER_FAULT, "encoder-fault"),
         (feedback(0.1, theta_dot=math.inf), Flag.ENCODER_FAULT, "encoder-fault"),
@@ -118,7 +118,7 @@ def test_feedback_faults_stop_safely(fb, flag, kind):
 
 def test_state_within_limits_plus_margin_is_no_fault():
     sup = SafetySupervisor(SafetySettings())
-    for fb in (feedback(0.0, theta=-0.29), feedback(0.0, theta=1.69),
+    for fb in (feedback(0.0, theta=-0.14), feedback(0.0, theta=1.54),
                feedback(0.0, theta_dot=4.9)):
         sup.begin_tick()
         assert sup.check_feedback(fb)

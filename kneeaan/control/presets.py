@@ -13,6 +13,7 @@ setting                  ``paper``              ``safe`` (default)
 ``horizon_prediction``   ``"hold"``             ``"compensate"`` (lag-compensated)
 ``soft_start_s``         0.0 (none)             1.0 s
 ``adaptation``           False (no halting)     False
+``mode_weight_rise_per_s`` None (unlimited)     2.0 /s (m rises 0 → 1 in ≥ 0.5 s)
 =======================  =====================  ==============================
 """
 
@@ -53,6 +54,12 @@ class PresetSettings(FrozenModel):
         (0 = none).
     adaptation : bool
         Trajectory halting while μS > R_th (paper Appendix, DESIGN §1.7).
+    mode_weight_rise_per_s : float or None
+        Largest rate at which the mode weight m may rise, 1/s (None: unlimited, the paper).
+        m falls (the robot becomes compliant) at once; after compliance it stiffens over
+        at least 1/rate s instead of within one FLA transition, so the MPC does not yank
+        a leg that is far from the reference back at full tracking weight (in simulation
+        that recovery kick reaches 2.4 rad/s).
     """
 
     torque_reference: TorqueReference
@@ -60,6 +67,7 @@ class PresetSettings(FrozenModel):
     horizon_prediction: HorizonPrediction
     soft_start_s: float = Field(ge=0.0, le=10.0)
     adaptation: bool
+    mode_weight_rise_per_s: float | None = Field(gt=0.0)
 
 
 PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
@@ -70,6 +78,7 @@ PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
             horizon_prediction="hold",
             soft_start_s=0.0,
             adaptation=False,
+            mode_weight_rise_per_s=None,
         ),
         "safe": PresetSettings(
             torque_reference="gravity",
@@ -77,6 +86,7 @@ PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
             horizon_prediction="compensate",
             soft_start_s=1.0,
             adaptation=False,
+            mode_weight_rise_per_s=2.0,
         ),
     }
 )

@@ -70,8 +70,10 @@ class SafetySettings(FrozenModel):
         Time to ramp to the safe torque in an emergency stop, s.
     max_fallback_ticks : int
         Consecutive ticks on the shifted previous MPC plan before a safe stop.
-    solve_budget_s : float
-        An MPC solve taking longer than this is an overrun, s.
+    solve_budget_s : float or None
+        An MPC solve taking longer than this is an overrun, s (default one 500 Hz tick).
+        None disables the wall-clock check (unpaced simulation, where results must not
+        depend on the machine's load); injected overruns still count.
     emg_checks : SignalCheckSettings
         Thresholds of the EMG signal checks (``kneeaan.emg.checks``).
     emg_recover_s : float
@@ -80,7 +82,7 @@ class SafetySettings(FrozenModel):
 
     tau_limit_nm: float = Field(25.0, gt=0.0)
     theta_limits_rad: tuple[float, float] = (0.0, 1.4)
-    theta_margin_rad: float = Field(0.3, ge=0.0)
+    theta_margin_rad: float = Field(0.15, ge=0.0)  # 1.4 + 0.15 < π/2, the mechanical stop
     theta_dot_limit_rad_s: float = Field(2.0, gt=0.0)
     theta_dot_margin_rad_s: float = Field(3.0, ge=0.0)
     safe_torque: Literal["zero", "damping"] = "zero"
@@ -88,7 +90,7 @@ class SafetySettings(FrozenModel):
     safe_stop_ramp_s: float = Field(0.2, gt=0.0, le=2.0)
     estop_ramp_s: float = Field(0.02, gt=0.0, le=2.0)
     max_fallback_ticks: int = Field(10, ge=0)
-    solve_budget_s: float = Field(1.5e-3, gt=0.0)
+    solve_budget_s: float | None = Field(2e-3, gt=0.0)
     emg_checks: SignalCheckSettings = SignalCheckSettings()
     emg_recover_s: float = Field(0.5, ge=0.0)
 

@@ -1,0 +1,637 @@
+"""The per-tick control law (DESIGN §3): EMG envelope → signal checks → HTE → reference →
+FLA → MPC → safety supervisor → τe.
+
+``ControlLaw`` is pure in the sense of DESIGN §3: it touches no clock, file or device; the
+loop hands it the actuator reading and the new EMG samples of a tick and commands the torque
+it returns. All per-tick buffers are allocated when the law is built.
+
+``LawConfig`` is the whole configuration as plain, JSON-serialisable data (it is sent to the
+controller process); ``law_config_from_profiles`` builds one from a subject's and the
+device's profiles and refuses a mode whose calibration is missing.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from kneeaan.config import FrozenModel, validate
+from kneeaan.control.flags import Flag
+from kneeaan.control.modes import (
+    MODES,
+    MPC_MODES,
+    ModeName,
+    fixed_mode_weight,
+    require_calibrations,
+)
+from kneeaan.control.presets import (
+    DEFAULT_PRESET,
+    PRESET_FIELDS,
+    PRESETS,
+    HorizonPrediction,
+    PresetName,
+    TorqueReference,
+    describe_differences,
+)
+from kneeaan.control.record import MAX_EMG_PER_TICK
+from kneeaan.control.safety import SafetySettings, SafetySupervisor
+from kneeaan.emg import EnvelopeFilter, EnvelopeSettings
+from kneeaan.errors import ConfigError, check_option
+from kneeaan.fla import ModeDetector
+from kneeaan.hardware.base import EmgChunk, JointFeedback
+from kneeaan.hte import HorizonPredictor, HorizonSettings, HteModel
+from kneeaan.model import KneeParams
+from kneeaan.mpc import MpcSettings, MpcSolver, MpcStatus
+from kneeaan.trajectory import HaltingReference, HaltingSettings, SinusoidReference
+
+FAULT_KINDS = ("solver-failure", "overrun")
+
+#: Run-time adjustable parameters (``ControlLaw.set_parameter``) and their ranges.
+RUNTIME_PARAMETERS = {"p_a": (0.0, 1.0), "p_s": (0.0, 1.0), "r_th": (0.0, 1.0)}
+
+
+class InjectedFault(FrozenModel):
+    """A controller-side fault injected for tests and ``--sim-fault``.
+
+    Written ``KIND@SECONDS`` (persistent from that time on) or ``KIND@SECONDS+DURATION``.
+
+    Attributes
+    ----------
+    kind : {"solver-failure", "overrun"}
+        ``solver-failure``: every MPC step reports failure; ``overrun``: every MPC step
+        counts as having exceeded its time budget.
+    at_s : float
+        Session time the fault begins, s.
+    duration_s : float or None
+        How long it lasts, s (None: until the end of the session).
+    """
+
+    kind: Literal["solver-failure", "overrun"]
+    at_s: float = Field(ge=0.0)
+    duration_s: float | None = Field(None, gt=0.0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _parse(cls, data):
+        if not isinstance(data, str):
+            return data
+        kind, sep, when = data.partition("@")
+        if not sep:
+            raise ValueError(f"fault {data!r} must be written KIND@SECONDS[+DURATION]")
+        check_option("fault kind", kind, FAULT_KINDS)
+        at, plus, dur = when.partition("+")
+        try:
+            out = {"kind": kind, "at_s": float(at)}
+            if plus:
+                out["duration_s"] = float(dur)
+        except ValueError:
+            raise ValueError(f"fault {data!r}: SECONDS and DURATION must be numbers") from None
+        return out
+
+    def active(self, t_s: float) -> bool:
+        """Whether the fault is active at session time ``t_s`` (s)."""
+        if t_s < self.at_s:
+            return False
+        return self.duration_s is None or t_s < self.at_s + self.duration_s
+
+    def __str__(self) -> str:
+        tail = "" if self.duration_s is None else f"+{self.duration_s:g}"
+        return f"{self.kind}@{self.at_s:g}{tail}"
+
+
+class PdGains(FrozenModel):
+    """Gains of the ``pd`` mode: ``τe = kp·(θr − θ) + kd·(θ̇r − θ̇)``.
+
+    Attributes
+    ----------
+    kp : float
+        Proportional gain, N·m/rad.
+    kd : float
+        Derivative gain, N·m·s/rad (0: the paper's proportional controller).
+    """
+
+    kp: float = Field(40.0, ge=0.0)
+    kd: float = Field(0.0, ge=0.0)
+
+
+class LawConfig(FrozenModel):
+    """Everything the control law needs, as plain data.
+
+    The settings a preset selects (``torque_reference``, ``human_torque_in_model``,
+    ``horizon_prediction``, ``soft_start_s``, ``adaptation``, ``mode_weight_rise_per_s``)
+    take the preset's value unless given; ``describe_differences(cfg)`` lists those that
+    differ. ``mpc``'s own ``torque_reference`` and ``human_torque_in_model`` always equal
+    the law's.
+
+    Attributes
+    ----------
+    mode : {"aan", "passive", "assist", "safety", "pd"}
+    preset : {"paper", "safe"}
+    torque_reference, human_torque_in_model, horizon_prediction, soft_start_s, adaptation,
+    mode_weight_rise_per_s
+        See ``kneeaan.control.presets.PresetSettings``.
+    p_a, p_s : float
+        Assistance and safety levels pA, pS in [0, 1] (paper 0.5 and 1.0).
+    r_th : float
+        Halting threshold R_th on μS in [0, 1] (used when ``adaptation`` is on).
+    mpc : MpcSettings
+    envelope : EnvelopeSettings
+    emg_rate_hz : float
+        EMG sampling rate, Hz.
+    n_emg_channels : int
+    hte : HteModel or None
+        Human torque estimation; None when not calibrated (τ̂h = 0).
+    knee : KneeParams or None
+        Combined exoskeleton + limb parameters the MPC model uses; None when not calibrated.
+    reference : SinusoidReference
+    pd : PdGains
+    safety : SafetySettings
+    rate_hz : float
+        Control rate, Hz.
+    faults : tuple of InjectedFault
+        Controller-side faults to inject (``"solver-failure@3"``, ``"overrun@2+0.05"``).
+    """
+
+    mode: ModeName = "aan"
+    preset: PresetName = DEFAULT_PRESET
+    torque_reference: TorqueReference
+    human_torque_in_model: bool
+    horizon_prediction: HorizonPrediction
+    soft_start_s: float = Field(ge=0.0, le=10.0)
+    adaptation: bool
+    mode_weight_rise_per_s: float | None = Field(gt=0.0)
+    p_a: float = Field(0.5, ge=0.0, le=1.0)
+    p_s: float = Field(1.0, ge=0.0, le=1.0)
+    r_th: float = Field(0.8, ge=0.0, le=1.0)
+    mpc: MpcSettings = MpcSettings()
+    envelope: EnvelopeSettings = EnvelopeSettings()
+    emg_rate_hz: float = Field(2048.0, gt=0.0)
+    n_emg_channels: int = Field(2, ge=1, le=2)
+    hte: HteModel | None = None
+    knee: KneeParams | None = None
+    reference: SinusoidReference = SinusoidReference()
+    pd: PdGains = PdGains()
+    safety: SafetySettings = SafetySettings()
+    rate_hz: float = Field(500.0, gt=0.0, le=10000.0)
+    faults: tuple[InjectedFault, ...] = ()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_from_preset(cls, data):
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        preset = data.get("preset", DEFAULT_PRESET)
+        check_option("preset", preset, tuple(PRESETS))
+        chosen = PRESETS[preset]
+        mpc = data.get("mpc")
+        mpc_given: dict = {}
+        if isinstance(mpc, MpcSettings):
+            mpc_given = {k: getattr(mpc, k) for k in mpc.model_fields_set}
+        elif isinstance(mpc, dict):
+            mpc_given = mpc
+        for name in PRESET_FIELDS:
+            in_mpc = name in ("torque_reference", "human_torque_in_model") and name in mpc_given
+            if name not in data or (data[name] is None and name != "mode_weight_rise_per_s"):
+                data[name] = mpc_given[name] if in_mpc else getattr(chosen, name)
+            elif in_mpc and mpc_given[name] != data[name]:
+                raise ValueError(
+                    f"{name} is {data[name]!r} but mpc.{name} is {mpc_given[name]!r}: set it "
+                    "once (on the law configuration)")
+        update = {"torque_reference": data["torque_reference"],
+                  "human_torque_in_model": data["human_torque_in_model"]}
+        if isinstance(mpc, MpcSettings):
+            data["mpc"] = mpc.model_copy(update=update)
+        else:
+            data["mpc"] = {**(mpc or {}), **update}
+        return data
+
+    def differences(self) -> dict[str, dict[str, object]]:
+        """Settings that differ from the preset (see ``describe_differences``)."""
+        return describe_differences(self)
+
+
+class ControlLaw:
+    """The per-tick law of DESIGN §3 with its safety supervisor.
+
+    Build with :meth:`from_config`; call :meth:`start` with the first reading, then
+    :meth:`tick` once per control period.
+    """
+
+    def __init__(self, cfg: LawConfig, solver: MpcSolver | None) -> None:
+        self.cfg = cfg
+        self.mode = cfg.mode
+        self._solver = solver
+        self._p_a = cfg.p_a
+        self._p_s = cfg.p_s
+        self._r_th = cfg.r_th
+        self._uses_mpc = cfg.mode in MPC_MODES
+        n = cfg.mpc.intervals
+        self._n = n
+        self._interval_s = cfg.mpc.dt_s
+        self._offsets = np.arange(n + 1) * self._interval_s
+        self._tau_h_h = np.zeros(n)
+        self._mode_weight_h = np.ones(n)
+        self._m_ramp = np.empty(n)
+        self._m_last = 1.0
+        self._plan = np.zeros(n)
+        self._plan_t = -math.inf
+        self._have_plan = False
+        self._envelope = EnvelopeFilter(cfg.emg_rate_hz, cfg.n_emg_channels, cfg.envelope)
+        self._hte = cfg.hte
+        # τ̂h is predicted at every control tick of the horizon; the MPC takes the ticks at
+        # the start of its intervals (interval k starts round(k·Δ·rate) ticks ahead)
+        tick_s = 1.0 / cfg.rate_hz
+        self._hte_index = np.rint(self._offsets[:n] / tick_s).astype(np.intp)
+        self._predictor = (
+            HorizonPredictor(cfg.hte, int(self._hte_index[-1]) + 1, tick_s,
+                             HorizonSettings(strategy=cfg.horizon_prediction))
+            if cfg.hte is not None else None
+        )
+        self._fla = ModeDetector(cfg.p_a, cfg.p_s, horizon_steps=n)
+        self._safety = SafetySupervisor(cfg.safety, cfg.soft_start_s,
+                                        emg_rate_hz=cfg.emg_rate_hz,
+                                        n_emg_channels=cfg.n_emg_channels)
+        self._faults = cfg.faults
+        self._events: list[tuple[float, str, str]] = []
+        self._href = HaltingReference(cfg.reference, n + 1, self._interval_s,
+                                      self._halting_settings())
+        self._started = False
+        self._t_last = 0.0
+        self._mu_s_last = 0.0
+        self._estop = False
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def from_config(cls, cfg: LawConfig) -> ControlLaw:
+        """Build the law (and its MPC solver, for the MPC modes).
+
+        Raises
+        ------
+        NotCalibratedError
+            If ``cfg.mode`` needs knee parameters or an HTE model that ``cfg`` lacks.
+        """
+        require_calibrations(cfg.mode, has_knee=cfg.knee is not None,
+                             has_hte=cfg.hte is not None)
+        solver = None
+        if cfg.mode in MPC_MODES:
+            solver = MpcSolver.build(cfg.mpc, cfg.knee)
+        return cls(cfg, solver)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def stopped(self) -> bool:
+        """True once a safe stop has reached the safe torque."""
+        return self._safety.stopped
+
+    @property
+    def stopping(self) -> bool:
+        """True while a safe stop is in progress or complete."""
+        return self._safety.stopping
+
+    @property
+    def p_a(self) -> float:
+        """Current assistance level pA (1)."""
+        return self._p_a
+
+    @property
+    def p_s(self) -> float:
+        """Current safety level pS (1)."""
+        return self._p_s
+
+    @property
+    def r_th(self) -> float:
+        """Current halting threshold R_th (1)."""
+        return self._r_th
+
+    def _event(self, t_s: float, kind: str, message: str) -> None:
+        self._events.append((float(t_s), kind, message))
+
+    def pop_events(self) -> list[tuple[float, str, str]]:
+        """Events ``(t_s, kind, message)`` produced since the previous call, in time order."""
+        events = self._events + self._safety.pop_events()
+        self._events = []
+        events.sort(key=lambda e: e[0])
+        return events
+
+    def start(self, feedback: JointFeedback) -> None:
+        """Begin a session at the reading ``feedback`` (soft start from its measured torque).
+
+        Resets the filter, the supervisor, the solver's warm start and the reference clock.
+        """
+        t = feedback.t_s
+        tau0 = feedback.tau_e_measured if math.isfinite(feedback.tau_e_measured) else 0.0
+        self._safety.reset(t, tau0)
+        self._envelope.reset()
+        if self._predictor is not None:
+            self._predictor.reset()
+        self._have_plan = False
+        self._plan.fill(tau0)
+        self._t_last = t
+        self._href.reset(0.0)
+        if self._solver is not None:
+            self._solver.reset()
+            self._warm_up(feedback)
+        self._mu_s_last = 0.0
+        self._started = True
+        diffs = describe_differences(self.cfg)
+        diff_txt = ", ".join(f"{k}={v['value']!r} (preset {v['preset']!r})"
+                             for k, v in diffs.items()) or "none"
+        faults = ", ".join(str(f) for f in self._faults)
+        self._event(t, "start",
+                    f"mode={self.mode} preset={self.cfg.preset}; differs from preset: "
+                    f"{diff_txt}" + (f"; injected faults: {faults}" if faults else ""))
+
+    def _halting_settings(self) -> HaltingSettings:
+        return HaltingSettings(enabled=self.cfg.adaptation, r_th=self._r_th)
+
+    def _warm_up(self, feedback: JointFeedback) -> None:
+        """Converge the first (cold) MPC solution before the first tick (DESIGN §5)."""
+        if not (math.isfinite(feedback.theta) and math.isfinite(feedback.theta_dot)):
+            return
+        self._tau_h_h.fill(0.0)
+        self._mode_weight_h.fill(1.0 if self.mode == "aan" else
+                                 fixed_mode_weight(self.mode, self._p_a, self._p_s))
+        result = self._solver.step(feedback.theta, feedback.theta_dot, self._href.theta_ref,
+                                   self._tau_h_h, self._mode_weight_h)
+        if result.ok:
+            self._plan[:] = result.u_plan
+            self._plan_t = feedback.t_s
+            self._have_plan = True
+
+    def set_reference(self, reference: SinusoidReference, t_start_s: float) -> None:
+        """Switch to a new reference (a new trial segment) whose clock starts at ``t_start_s``
+        on the session clock (the next tick advances it by one period)."""
+        self._href = HaltingReference(reference, self._n + 1, self._interval_s,
+                                      self._halting_settings())
+        self._href.reset(self._t_last - t_start_s)
+        self._event(t_start_s, "reference",
+                    f"reference offset={reference.offset_rad:g} rad amplitude="
+                    f"{reference.amplitude_rad:g} rad frequency={reference.frequency_hz:g} Hz")
+
+    def set_parameter(self, name: str, value: float) -> None:
+        """Change ``p_a``, ``p_s`` or ``r_th`` at run time (takes effect next tick).
+
+        Raises
+        ------
+        ConfigError
+            Unknown name or a value outside [0, 1].
+        """
+        check_option("parameter", name, tuple(RUNTIME_PARAMETERS))
+        lo, hi = RUNTIME_PARAMETERS[name]
+        value = float(value)
+        if not (lo <= value <= hi):
+            raise ConfigError(f"parameter {name!r} must be in [{lo:g}, {hi:g}], got {value!r}")
+        setattr(self, "_" + name, value)
+        self._fla.set_penalties(self._p_a, self._p_s)
+        self._href.settings = self._halting_settings()
+        self._event(self._t_last, "parameter", f"{name} = {value:g}")
+
+    def request_stop(self, reason: str, *, emergency: bool = False) -> None:
+        """Ramp to the safe torque (loop-level fault, e-stop, end of plan)."""
+        kind = "estop" if emergency else "stop-requested"
+        self._safety.trigger_stop(self._t_last, kind, reason, emergency=emergency)
+        if emergency:
+            self._estop = True
+
+    # ------------------------------------------------------------------ tick
+    def _fault_active(self, kind: str, t_s: float) -> bool:
+        for fault in self._faults:
+            if fault.kind == kind and fault.active(t_s):
+                return True
+        return False
+
+    def tick(self, feedback: JointFeedback, emg: EmgChunk, out) -> float:
+        """Run one control period.
+
+        Parameters
+        ----------
+        feedback : JointFeedback
+            The actuator reading of this tick.
+        emg : EmgChunk
+            EMG samples that arrived since the previous tick.
+        out : numpy.void or 0-d structured ndarray of ``RECORD_DTYPE``
+            The tick's record; every field except ``tick``, ``compute_time``, ``lateness``
+            and ``sim_*`` is written.
+
+        Returns
+        -------
+        float
+            τe to command, N·m, already checked by the safety supervisor.
+        """
+        if not self._started:
+            self.start(feedback)
+        cfg = self.cfg
+        sup = self._safety
+        sup.begin_tick()
+        t = feedback.t_s
+        dt = t - self._t_last
+        if dt < 0.0:
+            dt = 0.0
+        self._t_last = t
+        theta = feedback.theta
+        theta_dot = feedback.theta_dot
+
+        # 1. signal checks, envelope
+        state_ok = sup.check_feedback(feedback)
+        if sup.check_emg(t, emg):
+            env = self._envelope.update(emg.samples_mv)
+        else:
+            env = self._envelope.latest
+        n_raw = emg.samples_mv.shape[0]
+        k_raw = n_raw if n_raw <= MAX_EMG_PER_TICK else MAX_EMG_PER_TICK
+        out["emg_count"] = k_raw
+        if k_raw:
+            out["emg_t"][:k_raw] = emg.t_s[n_raw - k_raw:]
+            out["emg_raw"][:k_raw, :emg.samples_mv.shape[1]] = emg.samples_mv[n_raw - k_raw:]
+
+        # 2. HTE now and over the horizon
+        hte_on = self._predictor is not None and sup.emg_ok
+        if hte_on:
+            per_tick = self._predictor.update(env)
+            np.take(per_tick, self._hte_index, out=self._tau_h_h)
+            tau_h_hat = float(per_tick[0])
+        else:
+            tau_h_hat = 0.0
+            self._tau_h_h.fill(0.0)
+            if self._predictor is not None:
+                self._predictor.reset()
+
+        # 3. reference over the horizon (halting: the reference's own clock stops)
+        href = self._href
+        was_halted = href.halted
+        halted = href.advance(dt, self._mu_s_last)
+        if halted != was_halted:
+            self._event(t, "halt" if halted else "resume",
+                        f"mu_s={self._mu_s_last:.3f} {'>' if halted else '<='} "
+                        f"R_th={self._r_th:g}")
+        theta_ref = float(href.theta_ref[0])
+        theta_dot_ref = float(href.theta_dot_ref[0])
+
+        # 4. FLA → μA, μS, m over the horizon (fed the velocity the reference would have had)
+        if hte_on:
+            fla = self._fla
+            fla.evaluate_horizon(self._tau_h_h, href.theta_dot_fla[:self._n])
+            mu_a = float(fla.mu_a[0])
+            mu_s = float(fla.mu_s[0])
+        else:
+            mu_a = mu_s = 0.0
+        if self.mode == "aan":
+            if hte_on:
+                self._mode_weight_h[:] = self._fla.mode_weight
+            else:
+                self._mode_weight_h.fill(1.0)
+            rise = cfg.mode_weight_rise_per_s
+            if rise is not None:
+                # m may fall at once but rise at most `rise` per second, over the horizon too
+                m_now = min(self._mode_weight_h[0], self._m_last + rise * dt)
+                np.multiply(self._offsets[:self._n], rise, out=self._m_ramp)
+                self._m_ramp += m_now
+                np.minimum(self._mode_weight_h, self._m_ramp, out=self._mode_weight_h)
+            self._m_last = float(self._mode_weight_h[0])
+        elif self._uses_mpc:
+            self._mode_weight_h.fill(fixed_mode_weight(self.mode, self._p_a, self._p_s))
+        else:
+            self._mode_weight_h.fill(math.nan)
+        self._mu_s_last = mu_s
+
+        # 5. MPC (or PD) → τe
+        cost = math.nan
+        solve_time = 0.0
+        if not state_ok or sup.stopping:
+            tau_law = 0.0
+        elif self._uses_mpc:
+            result = self._solver.step(theta, theta_dot, href.theta_ref, self._tau_h_h,
+                                       self._mode_weight_h)
+            solve_time = result.solve_time_s
+            ok = bool(result.ok) and math.isfinite(result.tau_e)
+            detail = f"solver status {result.status!r}"
+            if self._fault_active("solver-failure", t):
+                ok, detail = False, "injected solver failure"
+            budget = cfg.safety.solve_budget_s
+            overrun = budget is not None and solve_time > budget
+            if self._fault_active("overrun", t):
+                overrun, detail = True, "injected overrun"
+            elif overrun:
+                detail = f"solve took {solve_time * 1e3:.3f} ms"
+            if sup.check_solver(t, ok, overrun, detail):
+                tau_law = float(result.tau_e)
+                cost = float(result.cost)
+                self._plan[:] = result.u_plan
+                self._plan_t = t
+                self._have_plan = True
+            else:
+                if result.status is MpcStatus.QP_FAILURE or result.status is MpcStatus.NONFINITE:
+                    # a failed QP can leave a warm start it cannot leave: the next step is
+                    # converged from a cold start
+                    self._solver.reset()
+                k = int((t - self._plan_t) / self._interval_s) if self._have_plan else 0
+                tau_law = float(self._plan[k if k < self._n else self._n - 1])
+        else:
+            tau_law = (cfg.pd.kp * (theta_ref - theta)
+                       + cfg.pd.kd * (theta_dot_ref - theta_dot))
+
+        # 6. safety supervisor shapes and checks the torque
+        tau_e = sup.shape_torque(t, tau_law, theta_dot)
+        flags = sup.flags
+        if halted:
+            flags |= Flag.HALTED
+        if self._estop:
+            flags |= Flag.ESTOP
+
+        out["t"] = t
+        out["theta"] = theta
+        out["theta_dot"] = theta_dot
+        out["theta_ref"] = theta_ref
+        out["theta_dot_ref"] = theta_dot_ref
+        out["ref_phase"] = href.phase
+        out["tau_e"] = tau_e
+        out["tau_e_measured"] = feedback.tau_e_measured
+        out["tau_h_hat"] = tau_h_hat
+        out["mu_a"] = mu_a
+        out["mu_s"] = mu_s
+        out["mode_weight"] = self._mode_weight_h[0]
+        out["cost"] = cost
+        out["solve_time"] = solve_time
+        out["flags"] = flags
+        out["emg_envelope"][:env.shape[0]] = env
+        return tau_e
+
+
+def _merge(base: dict, update: dict) -> dict:
+    """``base`` with ``update`` merged in, nested dicts merged key by key."""
+    out = dict(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def law_config_from_profiles(subject_profile, device_profile, *, mode: str | None = None,
+                             preset: str | None = None,
+                             overrides: dict | None = None) -> LawConfig:
+    """The law configuration of a session from the subject's and the device's profiles.
+
+    Mode, preset, pA, pS, R_th and adaptation come from the subject's controller
+    preferences unless given; the knee model is the device's exoskeleton parameters plus the
+    subject's limb parameters (superposition); the HTE model and the envelope cut-off it was
+    fitted with come from the subject's HTE calibration; the torque limit is the smaller of
+    the device's and the subject's; the joint range is the device's.
+
+    Parameters
+    ----------
+    subject_profile : kneeaan.storage.SubjectProfile
+    device_profile : kneeaan.storage.DeviceProfile or None
+    mode, preset : str, optional
+        Override the subject's preferences.
+    overrides : dict, optional
+        Further ``LawConfig`` fields (nested dicts merge into ``mpc``, ``safety``, ...).
+
+    Raises
+    ------
+    NotCalibratedError
+        If the mode needs a calibration the profiles lack (names it and the command).
+    ConfigError
+        If the resulting configuration is invalid (one line naming the field).
+    """
+    prefs = subject_profile.controller
+    mode = prefs.mode if mode is None else mode
+    preset = prefs.preset if preset is None else preset
+    check_option("mode", mode, MODES)
+    check_option("preset", preset, tuple(PRESETS))
+    subject_profile.require_calibrations(mode, device_profile)
+    exo = device_profile.exo if device_profile is not None else None
+    limb = subject_profile.limb
+    knee = exo.knee_params() + limb.knee_params() if exo is not None and limb is not None \
+        else None
+    limits = [device_profile.torque_limit_nm] if device_profile is not None else []
+    if prefs.torque_limit_nm is not None:
+        limits.append(prefs.torque_limit_nm)
+    data: dict = {
+        "mode": mode, "preset": preset, "p_a": prefs.p_a, "p_s": prefs.p_s,
+        "r_th": prefs.r_th, "adaptation": prefs.adaptation,
+        "knee": knee.as_dict() if knee is not None else None,
+    }
+    mpc: dict = {}
+    safety: dict = {}
+    if limits:
+        limit = min(limits)
+        mpc["tau_bounds"] = (-limit, limit)
+        safety["tau_limit_nm"] = limit
+    if device_profile is not None:
+        mpc["theta_bounds"] = tuple(device_profile.theta_bounds)
+        safety["theta_limits_rad"] = tuple(device_profile.theta_bounds)
+    hte = subject_profile.hte
+    if hte is not None:
+        data["hte"] = {"b0": hte.b0, "a1": hte.a1, "a2": hte.a2, "lead_s": hte.lead_s}
+        data["envelope"] = {"lowpass_hz": hte.envelope_lowpass_hz}
+    data["mpc"] = mpc
+    data["safety"] = safety
+    if overrides:
+        data = _merge(data, dict(overrides))
+    return validate(LawConfig, data, f"controller configuration of {subject_profile.subject_id}")
