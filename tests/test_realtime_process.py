@@ -153,3 +153,54 @@ def test_malformed_sim_fault_is_a_config_error(text, match):
 def test_sim_fault_parses():
     fault = parse_sim_fault("joint-limit@2.5")
     assert (fault.kind, fault.at_s) == ("joint-limit", 2.5)
+
+
+def _run_with_stalls(stalls, duration_s=1.5):
+    """Run a paced PD session, stalling the controller (SIGSTOP/SIGCONT) as told.
+
+    ``stalls`` is a list of (after_ticks, stop_s, gap_s, count): once ``after_ticks``
+    records arrived, stop the process for ``stop_s``, resume for ``gap_s``, ``count`` times.
+    """
+    import os
+    import signal
+
+    spec = _spec(duration_s=duration_s, mode="pd")
+    # The real settings: SCHED_FIFO where allowed, so that only the stalls make ticks late.
+    loop = spec.loop.model_copy(update={"realtime_priority": 80, "cpu": -1,
+                                        "burst_count": 5, "burst_window_ticks": 25})
+    proc = ControllerProcess(spec.model_copy(update={"loop": loop}))
+    pending = list(stalls)
+
+    def on_records(records):
+        while pending and len(records) >= pending[0][0]:
+            _, stop_s, gap_s, count = pending.pop(0)
+            for _ in range(count):
+                os.kill(proc.pid, signal.SIGSTOP)
+                time.sleep(stop_s)
+                os.kill(proc.pid, signal.SIGCONT)
+                time.sleep(gap_s)
+
+    try:
+        proc.start()
+        proc.wait_ready(timeout_s=120)
+        proc.go()
+        records, events = _drain_until_done(proc, on_records=on_records)
+    finally:
+        proc.join(5)
+        proc.close()
+    return records, events
+
+
+def test_an_isolated_stall_is_ridden_out_and_a_burst_stops_safely():
+    records, events = _run_with_stalls([(200, 0.03, 0.0, 1)])
+    late = records["flags"] & Flag.LATE != 0
+    assert 1 <= late.sum() <= 3  # the stalled tick (skipped deadlines are not re-run)
+    assert records["lateness"].max() > 0.02
+    assert not any("overrun burst" in m for _, _, m in events)
+    assert any(k == "session-end" and m == "end of plan" for _, k, m in events)
+
+    records, events = _run_with_stalls([(200, 0.004, 0.002, 8)])
+    assert any(k == "fault" and "overrun burst" in m for _, k, m in events)
+    assert any(k == "estop" and "overrun burst" in m for _, k, m in events)
+    assert records["flags"][-1] & Flag.SAFE_STOP and records["tau_e"][-1] == 0.0
+    assert len(records) < 1.5 * 500  # stopped before the end of the plan
