@@ -75,6 +75,10 @@ def parse_sweep(text: str) -> Sweep:
         numbers = tuple(float(v) for v in values.split(","))
     except ValueError:
         raise ConfigError(f"--sweep {text!r}: the values must be numbers") from None
+    check_option("--sweep parameter", name.strip(), SWEEP_PARAMETERS)
+    for value in numbers:
+        if not (0.0 <= value <= 1.0) or math.isnan(value):
+            raise ConfigError(f"--sweep {text!r}: values must be in [0, 1], got {value!r}")
     return Sweep(parameter=name.strip(), values=numbers)
 
 
