@@ -227,6 +227,8 @@ class LoggedTrial:
         EMG envelope as the loop computed it, mV.
     cut : str or None
         Why the trial is shorter than planned (None: complete).
+    envelope_lowpass_hz : float or None
+        Envelope low-pass of the loop that recorded the trial (log config), Hz.
     """
 
     log: str
@@ -245,6 +247,7 @@ class LoggedTrial:
     phase: np.ndarray = field(repr=False)
     envelope: np.ndarray = field(repr=False)
     cut: str | None = None
+    envelope_lowpass_hz: float | None = None
 
     @property
     def duration_s(self) -> float:
@@ -287,6 +290,10 @@ def trials_from_log(log) -> list[LoggedTrial]:
     if not rate_hz > 0:
         raise DataError(f"{log.path}: root attribute rate_hz is missing or not positive")
     backend = str(log.attrs.get("backend", ""))
+    config = log.attrs.get("config") or {}
+    if isinstance(config, str):
+        config = json.loads(config)
+    lowpass = (config.get("envelope") or {}).get("lowpass_hz")
     envelope = np.asarray(control["emg_envelope"], dtype=float)
     envelope = envelope.reshape(envelope.shape[0], -1) if envelope.size else \
         np.zeros((t.size, 2))
@@ -323,8 +330,8 @@ def trials_from_log(log) -> list[LoggedTrial]:
             tau_e=np.asarray(control["tau_e_measured"][rows], float),
             tau_e_commanded=np.asarray(control["tau_e"][rows], float),
             phase=np.asarray(control["ref_phase"][rows], float),
-            envelope=envelope[rows],
-            cut=cut))
+            envelope=envelope[rows], cut=cut,
+            envelope_lowpass_hz=None if lowpass is None else float(lowpass)))
     return trials
 
 
@@ -598,18 +605,11 @@ def _after_lead_in(tr: LoggedTrial, lead_in_s: float) -> LoggedTrial:
     return dataclasses.replace(tr, **arrays)
 
 
-def _envelope_lowpass(paths: Sequence[str | Path]) -> float:
-    from kneeaan.storage import read_session_log
-
-    values = set()
-    for path in paths:
-        config = read_session_log(path).attrs.get("config") or {}
-        if isinstance(config, str):
-            config = json.loads(config)
-        lowpass = (config.get("envelope") or {}).get("lowpass_hz")
-        if lowpass is None:
-            raise DataError(f"{path}: the log's config has no envelope.lowpass_hz")
-        values.add(float(lowpass))
+def _envelope_lowpass(trials: Sequence[LoggedTrial]) -> float:
+    values = {tr.envelope_lowpass_hz for tr in trials}
+    if None in values:
+        logs = sorted({tr.log for tr in trials if tr.envelope_lowpass_hz is None})
+        raise DataError(f"{logs[0]}: the log's config has no envelope.lowpass_hz")
     if len(values) != 1:
         raise DataError(f"the HTE logs were recorded with different envelope low-pass "
                         f"cut-offs {sorted(values)} Hz; fit them separately")
@@ -635,7 +635,7 @@ def analyse_hte(paths: Sequence[str | Path],
                         "tau_hr = tau_e,R - tau_e,C; " + "; ".join(i["message"] for i in
                                                                   (*issues, *sel.issues)))
     used_logs = _used_logs(sel.trials)
-    lowpass = _envelope_lowpass(used_logs)
+    lowpass = _envelope_lowpass(sel.trials)
     rates = {tr.rate_hz for tr in sel.trials}
     if len(rates) != 1:
         raise DataError(f"the HTE logs have different control rates {sorted(rates)} Hz")
