@@ -361,6 +361,9 @@ class SessionRequest(FrozenModel):
         if not self.duration_s > 0 or not np.isfinite(self.duration_s):
             raise ConfigError(f"--duration must be a finite number of seconds > 0, "
                               f"got {self.duration_s!r}")
+        if not self.paced and self.emg != "sim":
+            raise ConfigError("--fast (unpaced) needs the simulated EMG 'sim': a live LSL "
+                              f"stream runs in real time, got --emg {self.emg!r}")
         if not self.paced and self.backend != "sim":
             raise ConfigError("--fast (unpaced) runs only on the simulator backend 'sim', "
                               f"got backend {self.backend!r}")

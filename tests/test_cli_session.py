@@ -48,6 +48,8 @@ def home(tmp_path_factory):
     (["--subject", "S1", "--mode", "passive", "--preset", "fast"], "'preset'"),
     (["--subject", "RAW", "--mode", "aan", "--virtual-subject", "paper-S1"], "calibration"),
     (["--subject", "S1", "--mode", "passive", "--virtual-subject", "paper-S9"], "paper-S9"),
+    (["--subject", "S1", "--mode", "passive", "--emg", "lsl"], "--fast"),
+    (["--subject", "S1", "--mode", "passive", "--p-a", "1.5"], "--p-a"),
 ])
 def test_bad_input_exits_2_with_one_line(home, capsys, args, needle):
     before = sorted(home.rglob("*.h5"))
