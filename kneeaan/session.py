@@ -196,6 +196,8 @@ def run_session(
         controller.start()
         try:
             controller.wait_ready()
+            if signals.received:  # interrupted while the controller was being built
+                raise KeyboardInterrupt(f"{signals.received} before the session started")
             all_attrs = {**attrs, "rate_hz": loop.rate_hz,
                          "pacing": "realtime" if loop.paced else "fast",
                          "plan": plan.model_dump(mode="json"),
