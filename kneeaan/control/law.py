@@ -263,6 +263,7 @@ class ControlLaw:
         self._t_last = 0.0
         self._mu_s_last = 0.0
         self._estop = False
+        self._pending_stop: tuple[str, str, bool] | None = None
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -391,11 +392,11 @@ class ControlLaw:
         self._event(self._t_last, "parameter", f"{name} = {value:g}")
 
     def request_stop(self, reason: str, *, emergency: bool = False) -> None:
-        """Ramp to the safe torque (loop-level fault, e-stop, end of plan)."""
+        """Ramp to the safe torque (loop-level fault, e-stop, end of plan), from the next
+        tick on; an emergency stop ramps within ``safety.estop_ramp_s``."""
         kind = "estop" if emergency else "stop-requested"
-        self._safety.trigger_stop(self._t_last, kind, reason, emergency=emergency)
-        if emergency:
-            self._estop = True
+        if self._pending_stop is None or emergency:
+            self._pending_stop = (kind, reason, emergency)  # acted on at the next tick
 
     # ------------------------------------------------------------------ tick
     def _fault_active(self, kind: str, t_s: float) -> bool:
@@ -434,6 +435,11 @@ class ControlLaw:
         self._t_last = t
         theta = feedback.theta
         theta_dot = feedback.theta_dot
+        if self._pending_stop is not None:
+            kind, reason, emergency = self._pending_stop
+            self._pending_stop = None
+            sup.trigger_stop(t, kind, reason, emergency=emergency)
+            self._estop = self._estop or emergency
 
         # 1. signal checks, envelope
         state_ok = sup.check_feedback(feedback)

@@ -329,7 +329,7 @@ class SafetySupervisor:
             self.flags |= Flag.SAFE_STOP
             target = self.safe_torque(theta_dot)
             alpha = (t_s - self._stop_t) / self._stop_ramp_s
-            if alpha >= 1.0:
+            if alpha >= 1.0 - 1e-9:  # tick times are sums of periods: allow rounding
                 tau = target
                 if not self.stopped:
                     self.stopped = True
