@@ -57,13 +57,15 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``kneeaan`` console script."""
     try:
         app(args=argv, standalone_mode=False, prog_name="kneeaan")
-    except click.exceptions.Abort:
+    except (click.exceptions.Abort, typer.Abort):
         print("kneeaan: aborted", file=sys.stderr)
         sys.exit(130)
-    except click.exceptions.Exit as exc:
+    except (click.exceptions.Exit, typer.Exit) as exc:
         sys.exit(exc.exit_code)
-    except click.ClickException as exc:
-        print(f"kneeaan: error: {exc.format_message()}", file=sys.stderr)
+    except (click.ClickException, typer.TyperException) as exc:
+        # typer >= 0.16 vendors click: its usage errors are not click's classes
+        text = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        print(f"kneeaan: error: {text}", file=sys.stderr)
         sys.exit(2)
     except KneeaanError as exc:
         message = str(exc).replace("\n", " ")
