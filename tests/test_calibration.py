@@ -139,11 +139,14 @@ def test_from_log_reproduces_the_live_numbers_exactly(live, step):
         args += ["--subject", SUBJECT]
     if step == "hte":
         args += ["--repetitions", str(REPETITIONS)]
-    for log in out["steps"][step]["logs"]:
-        args += ["--from-log", log]
-    proc = kneeaan(home, *args)
+    logs = list(out["steps"][step]["logs"])
+    if step == "limb":  # several files after one --from-log; a log of another step is noted
+        logs += out["steps"]["hte"]["logs"]
+    proc = kneeaan(home, *args, "--from-log", *logs)
     assert proc.returncode == 0, proc.stderr
     again = json.loads(proc.stdout)
+    if step == "limb":
+        assert [i["kind"] for i in again["issues"]] == ["no-trials"]
     assert again["values"] == out["steps"][step]["values"]
     assert again["fit"] == out["steps"][step]["fit"]
     assert again["profile_path"] == out["steps"][step]["profile_path"]
@@ -287,6 +290,8 @@ def test_bad_input_exits_2_with_one_line(tmp_path):
         (("calibrate", "exo", "--backend", "sym"), "'sym'"),
         (("calibrate", "hte", "--subject", "nobody"), "nobody"),
         (("calibrate", "exo", "--trial-duration", "-1"), "--trial-duration"),
+        (("calibrate", "limb"), "Missing option '--subject'"),
+        (("calibrate", "exo", "stray.h5"), "--from-log FILE"),
     ):
         proc = kneeaan(tmp_path, *args)
         assert proc.returncode == 2, (args, proc.stderr)

@@ -23,7 +23,10 @@ _OPTION_OF_FIELD = {"hte_repetitions": "--repetitions", "trial_min_s": "--trial-
 _BACKEND = typer.Option("sim", "--backend", help="sim|hebi")
 _EMG = typer.Option("sim", "--emg", help="sim|lsl")
 _FROM_LOG = typer.Option(None, "--from-log", help="Re-run the analysis offline on recorded "
-                         "session logs (repeatable); no trial is run.")
+                         "session logs (--from-log A.h5 B.h5 ... or repeated); no trial is "
+                         "run.")
+_MORE_LOGS = typer.Argument(None, metavar="[FILE]...", help="Further logs of --from-log.",
+                            show_default=False)
 _YES = typer.Option(False, "--yes", "-y", help="Answer every prompt with yes (scripted use).")
 _JSON = typer.Option(False, "--json", help="Print one JSON object (values, fit statistics, "
                      "issues, profile path) on stdout.")
@@ -83,10 +86,17 @@ def _live(title: str):
     return LiveView(stderr_console, title)
 
 
-def _step(step: str, run, subject: str | None, from_log, virtual_subject: str | None):
+def _logs(from_log: list[str] | None, more: list[str] | None) -> list[Path] | None:
+    if more and not from_log:
+        raise ConfigError(f"unexpected argument(s) {' '.join(more)}: session logs are given "
+                          "with --from-log FILE ...")
+    return [Path(p) for p in (*(from_log or ()), *(more or ()))] if from_log else None
+
+
+def _step(step: str, run, subject: str | None, logs: list[Path] | None,
+          virtual_subject: str | None):
     from kneeaan import calibration
 
-    logs = [Path(p) for p in from_log] if from_log else None
     view = None if logs is not None else _live(f"calibrate {step}" +
                                                 (f" · {subject}" if subject else ""))
     if view is not None:
@@ -136,35 +146,41 @@ def _emit(result, json_out: bool) -> None:
 
 
 def exo(
+    more_logs: list[str] = _MORE_LOGS,
     backend: str = _BACKEND, emg: str = _EMG, from_log: list[str] = _FROM_LOG,
     yes: bool = _YES, json_out: bool = _JSON, seed: int = _SEED,
     realtime: bool = _REALTIME, trial_duration: float = _TRIAL_S,
 ) -> None:
     """Identify the exoskeleton alone (J, B, τg) and save them to the device profile."""
+    logs = _logs(from_log, more_logs)
     run = _run(backend, emg, realtime, seed, yes, _settings(trial_duration, None))
-    _emit(_step("exo", run, None, from_log, None), json_out)
+    _emit(_step("exo", run, None, logs, None), json_out)
 
 
 def limb(
+    more_logs: list[str] = _MORE_LOGS,
     subject: str = _SUBJECT, backend: str = _BACKEND, emg: str = _EMG,
     from_log: list[str] = _FROM_LOG, yes: bool = _YES, json_out: bool = _JSON,
     virtual_subject: str = _VIRTUAL, seed: int = _SEED, realtime: bool = _REALTIME,
     trial_duration: float = _TRIAL_S,
 ) -> None:
     """Identify the relaxed subject's limb (combined − exoskeleton) into their profile."""
+    logs = _logs(from_log, more_logs)
     run = _run(backend, emg, realtime, seed, yes, _settings(trial_duration, None))
-    _emit(_step("limb", run, subject, from_log, virtual_subject), json_out)
+    _emit(_step("limb", run, subject, logs, virtual_subject), json_out)
 
 
 def hte(
+    more_logs: list[str] = _MORE_LOGS,
     subject: str = _SUBJECT, backend: str = _BACKEND, emg: str = _EMG,
     from_log: list[str] = _FROM_LOG, yes: bool = _YES, json_out: bool = _JSON,
     virtual_subject: str = _VIRTUAL, seed: int = _SEED, realtime: bool = _REALTIME,
     repetitions: int = _REPETITIONS,
 ) -> None:
     """Calibrate the subject's human torque estimation (HTE) into their profile."""
+    logs = _logs(from_log, more_logs)
     run = _run(backend, emg, realtime, seed, yes, _settings(None, repetitions))
-    _emit(_step("hte", run, subject, from_log, virtual_subject), json_out)
+    _emit(_step("hte", run, subject, logs, virtual_subject), json_out)
 
 
 _INSTRUCTIONS = {
