@@ -203,7 +203,7 @@ def identify_knee(
         raise DataError(f"identify_knee: trim_s must be >= 0 s, got {trim_s!r}")
     trials = _split_trials(t, theta, tau_e, trial, labels)
 
-    rows, targets, times, owners, kept = [], [], [], [], []
+    rows, targets, times, owners, kept, angles = [], [], [], [], [], []
     for i, tr in enumerate(trials):
         dt = _sample_step(tr)
         fs = 1.0 / dt
@@ -233,6 +233,7 @@ def identify_knee(
                 f"{min_trial_s:g} s are needed"
             )
         rows.append(np.column_stack([theta_dd[keep], theta_dot[keep], np.sin(theta_f[keep])]))
+        angles.append(theta_f[keep])
         targets.append(tau[keep])
         times.append(tr.t[keep])
         owners.append(np.full(int(keep.sum()), i))
@@ -240,7 +241,7 @@ def identify_knee(
 
     phi = np.concatenate(rows)
     y = np.concatenate(targets)
-    excursion = float(np.ptp(np.arcsin(phi[:, 2])))
+    excursion = float(np.ptp(np.concatenate(angles)))
     if excursion < min_excursion_rad:
         raise DataError(
             f"identify_knee: degenerate regression, the joint angle spans {excursion:.3g} rad "
