@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -44,6 +45,12 @@ PHASES = ("extension", "flexion")
 ACTIVE_PHASE = {"EA": "extension", "ER": "extension", "FA": "flexion", "FR": "flexion"}
 #: Seeds of consecutive subjects are this far apart (steps are 100 apart within a subject).
 SUBJECT_SEED_STRIDE = 10_000
+
+#: One task at a time per process: a Dask worker with several threads (or
+#: ``LocalCluster(processes=False)``) must not run two sessions at once, because the loop
+#: switches the garbage collector off process-wide and the compiled MPC and the simulator
+#: are not written for concurrent use from threads.
+_TASK_LOCK = threading.Lock()
 
 #: Relative half-widths of the uniform perturbations of a drawn subject.
 LIMB_SPREAD = 0.15
@@ -236,6 +243,11 @@ def run_step_task(payload: dict) -> dict:
         ``status``, ``result`` (calibration values/fit or session metrics), ``profiles``
         after the step, ``sim_s`` (simulated seconds), ``cpu_s``.
     """
+    with _TASK_LOCK:
+        return _run_step_task(payload)
+
+
+def _run_step_task(payload: dict) -> dict:
     from kneeaan.inprocess import run_session_in_process
     from kneeaan.runner import RunOptions, ScriptedOperator, execute_step
     from kneeaan.storage import DeviceProfile, ProfileStore, SubjectProfile
@@ -389,7 +401,7 @@ def run_study(spec: StudySpec, *, workers: int = 2, scheduler: str | None = None
                     outputs[task.key] = future.result()
                 except KneeaanError as exc:
                     raise type(exc)(f"study: {name}, step {label}: {exc}") from None
-                if outputs[task.key]["status"] != "done":
+                if outputs[task.key]["status"] != "done" and task.preset is None:
                     raise KneeaanError(f"study: {name}, step {label} did not finish: "
                                        f"{outputs[task.key]['message']}")
                 if progress is not None:
@@ -411,6 +423,7 @@ def run_study(spec: StudySpec, *, workers: int = 2, scheduler: str | None = None
                 entry = steps.setdefault(label, {"kind": "session",
                                                  "condition": step.condition, "runs": []})
                 entry["runs"].append({"preset": task.preset, "value": task.value,
+                                      "completed": out["status"] == "done",
                                       "metrics": out["result"]})
             else:
                 steps[label] = {"kind": step.kind, **out["result"]}

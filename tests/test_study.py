@@ -148,7 +148,9 @@ def test_dask_scheduler_gives_the_numbers_of_the_process_pool():
                       dashboard_address=None) as cluster:
         dask = run_study(spec, scheduler=cluster.scheduler_address)
     assert dask["executor"] == "dask"
-    assert _numbers(pool) == _numbers(dask)
+    # compared as JSON text: NaN (a phase a short session never reached) equals NaN there
+    assert json.dumps(_numbers(pool), sort_keys=True) == json.dumps(_numbers(dask),
+                                                                    sort_keys=True)
     cohort = _numbers(pool)
     assert {r["preset"] for r in cohort["runs"]} == {"paper", "safe"}
     assert cohort["calibration"]["hte_rmse_nm"] > 0
