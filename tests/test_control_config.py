@@ -169,3 +169,25 @@ def test_pd_mode_needs_no_calibration():
                                    mode="pd")
     assert cfg.knee is None and cfg.hte is None
     ControlLaw.from_config(cfg)
+
+
+def test_the_record_keeps_the_newest_emg_samples_and_says_when_some_do_not_fit():
+    import numpy as np
+
+    from kneeaan.control.record import MAX_EMG_PER_TICK, RECORD_DTYPE
+    from kneeaan.hardware.base import EmgChunk, JointFeedback
+
+    law = ControlLaw.from_config(LawConfig(mode="pd"))
+    rec = np.zeros(1, RECORD_DTYPE)[0]
+    fb = JointFeedback(t_s=0.0, theta=0.2, theta_dot=0.0, tau_e_measured=0.0)
+    law.start(fb)
+    n = MAX_EMG_PER_TICK + 8
+    t = np.arange(n) / 2048.0
+    x = np.column_stack([np.sin(t * 500), np.cos(t * 700)])
+    law.tick(fb, EmgChunk(t, x), rec)
+    assert rec["emg_count"] == MAX_EMG_PER_TICK
+    assert np.array_equal(rec["emg_t"], t[-MAX_EMG_PER_TICK:])
+    assert np.allclose(rec["emg_raw"], x[-MAX_EMG_PER_TICK:], atol=1e-6)
+    assert [k for _, k, _ in law.pop_events()] == ["start", "emg-overflow"]
+    law.tick(JointFeedback(0.002, 0.2, 0.0, 0.0), EmgChunk(t[:3] + 1, x[:3]), rec)
+    assert rec["emg_count"] == 3 and law.pop_events() == []

@@ -449,6 +449,10 @@ class ControlLaw:
             env = self._envelope.latest
         n_raw = emg.samples_mv.shape[0]
         k_raw = n_raw if n_raw <= MAX_EMG_PER_TICK else MAX_EMG_PER_TICK
+        if k_raw < n_raw:
+            self._event(t, "emg-overflow",
+                        f"{n_raw} EMG samples in one tick; the record keeps the newest "
+                        f"{MAX_EMG_PER_TICK} (the envelope used all)")
         out["emg_count"] = k_raw
         if k_raw:
             out["emg_t"][:k_raw] = emg.t_s[n_raw - k_raw:]
