@@ -10,7 +10,8 @@ encoder NaN (θ or θ̇ non-finite)                safe stop with zero torque (`
 device fault reported by the actuator          safe stop (``device-fault``)
 EMG stale, flat, saturated or non-finite       HTE off: τ̂h = 0, passive (``emg-fault``);
                                                back on after ``emg_recover_s`` clean
-                                               (``emg-recovered``)
+                                               (``emg-recovered``); with
+                                               ``on_emg_fault = "stop"``: safe stop
 MPC failure, non-finite output or overrun      shifted previous plan (``mpc-failure`` /
                                                ``mpc-overrun``) for ≤ ``max_fallback_ticks``
                                                ticks, then safe stop
@@ -78,6 +79,9 @@ class SafetySettings(FrozenModel):
         Thresholds of the EMG signal checks (``kneeaan.emg.checks``).
     emg_recover_s : float
         Clean EMG needed before the HTE is switched back on, s (hysteresis).
+    on_emg_fault : {"passive", "stop"}
+        Answer to an EMG fault: ``passive`` turns the HTE off (τ̂h = 0) and the session
+        goes on; ``stop`` also safe-stops it (for protocols that need the EMG throughout).
     """
 
     tau_limit_nm: float = Field(25.0, gt=0.0)
@@ -93,6 +97,7 @@ class SafetySettings(FrozenModel):
     solve_budget_s: float | None = Field(2e-3, gt=0.0)
     emg_checks: SignalCheckSettings = SignalCheckSettings()
     emg_recover_s: float = Field(0.5, ge=0.0)
+    on_emg_fault: Literal["passive", "stop"] = "passive"
 
     @model_validator(mode="after")
     def _ordered_limits(self) -> SafetySettings:
@@ -255,8 +260,11 @@ class SafetySupervisor:
             if self.emg_ok:
                 self.emg_ok = False
                 self._emg_fault_kind = _fault_names(blocking)
-                self._event(t_s, "emg-fault",
-                            f"{self._emg_fault_kind} EMG: HTE off (tau_h_hat = 0, passive)")
+                message = f"{self._emg_fault_kind} EMG: HTE off (tau_h_hat = 0, passive)"
+                if self.settings.on_emg_fault == "stop" and not self.stopping:
+                    self.trigger_stop(t_s, "emg-fault", message + "; on_emg_fault = 'stop'")
+                else:
+                    self._event(t_s, "emg-fault", message)
         elif not self.emg_ok:
             self.flags |= Flag.EMG_FAULT
             if math.isnan(self._emg_clean_since):
