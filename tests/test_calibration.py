@@ -36,7 +36,7 @@ pytestmark = pytest.mark.slow
 SUBJECT = "S1"
 VIRTUAL = load_virtual_subject("paper-S1")
 TRIAL_S = 5.0  # shortened identification trials (default 20 s)
-REPETITIONS = 2  # shortened HTE trials (default 6 cycles per condition)
+REPETITIONS = 3  # shortened HTE trials (default 6 cycles per condition)
 PAPER_HTE_RMSE_NM = 2.82
 
 
