@@ -508,7 +508,8 @@ def cohort_metrics(study: dict) -> dict:
             if step["kind"] == "hte-calibration":
                 fit = step["fit"]
                 entry.update(hte_rmse_nm=fit["rmse_nm"], hte_nrmse=fit["nrmse"],
-                             hte_accuracy_pct=fit["accuracy"], hte_cv_rmse_nm=fit["cv_rmse_nm"],
+                             hte_accuracy_pct=100.0 * fit["accuracy"],
+                             hte_cv_rmse_nm=fit["cv_rmse_nm"],
                              hte_lead_s=step["values"]["lead_s"],
                              hte_coefficients=step["values"])
             elif step["kind"] == "limb-identification":
