@@ -10,7 +10,8 @@ this call costs well under a microsecond.
 from __future__ import annotations
 
 import ctypes
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -27,12 +28,15 @@ class CompiledFunction:
         Shared library built from the generated C.
     name : str
         Name of the casadi Function in it.
+    source_name : str
+        Name of the generated C file (without ``.c``): the prefix of its library-wide
+        symbols such as ``<source_name>_casadi_int_size``.
     """
 
-    def __init__(self, library: Path, name: str) -> None:
+    def __init__(self, library: Path, name: str, source_name: str) -> None:
         self._lib = ctypes.CDLL(str(library))
         self.name = name
-        int_size = getattr(self._lib, f"{name}_casadi_int_size")()
+        int_size = getattr(self._lib, f"{source_name}_casadi_int_size")()
         int_type = {4: ctypes.c_int32, 8: ctypes.c_int64}.get(int_size)
         if int_type is None:
             raise SolverError(f"{library}: unsupported casadi_int size {int_size}")
@@ -52,6 +56,9 @@ class CompiledFunction:
         self._fn = getattr(self._lib, name)
         self._fn.restype = ctypes.c_int
         self._fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        # the same symbol without argtypes: ctypes arrays and ints pass through unconverted
+        self._raw = self._lib[name]  # item access: a new function object, unlike getattr
+        self._raw.restype = ctypes.c_int
 
     @property
     def n_in(self) -> int:
@@ -79,3 +86,16 @@ class CompiledFunction:
     def call(self, arg: ctypes.Array, res: ctypes.Array) -> int:
         """Evaluate; returns the generated function's status (0 = success)."""
         return self._fn(arg, res, self._iw, self._w, self._mem)
+
+    def bind(self, inputs: Sequence[np.ndarray], outputs: Sequence[np.ndarray]
+             ) -> Callable[[], int]:
+        """A zero-argument callable evaluating on these buffers (→ status, 0 = success).
+
+        All arguments are converted once, here: a call is the bare foreign call. The
+        caller keeps the buffers alive for as long as it uses the callable.
+        """
+        arg = self.pointer_array(inputs, outputs=False)
+        res = self.pointer_array(outputs, outputs=True)
+        bound = functools.partial(self._raw, arg, res, self._iw, self._w, self._mem)
+        bound.keepalive = (arg, res, inputs, outputs)  # the pointers' targets
+        return bound

@@ -18,6 +18,7 @@ import subprocess
 import tempfile
 from dataclasses import asdict
 from pathlib import Path
+from typing import NamedTuple
 
 import casadi as ca
 
@@ -60,10 +61,12 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def generate_source(function: ca.Function) -> str:
-    """C source of ``function`` and its dependencies (casadi ``CodeGenerator``)."""
-    generator = ca.CodeGenerator(f"{function.name()}.c", {"with_header": False})
-    generator.add(function)
+def generate_source(functions: list[ca.Function], name: str) -> str:
+    """C source of ``functions`` and their dependencies in one file (casadi
+    ``CodeGenerator``; shared dependencies are emitted once)."""
+    generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    for function in functions:
+        generator.add(function)
     return generator.dump()
 
 
@@ -82,9 +85,19 @@ def cache_key(source: str, structure: OcpStructure, compiler: str,
     return digest.hexdigest()[:24]
 
 
-def compile_library(source: str, name: str, key: str, cache_dir: Path, compiler: str,
-                    flags: tuple[str, ...]) -> Path:
-    """Return the cached shared library for ``key``, building it if it is missing.
+class LibrarySource(NamedTuple):
+    """One library to build: generated C ``source`` named ``name`` (the file's stem, the
+    prefix of its library-wide symbols) and its cache ``key``."""
+
+    source: str
+    name: str
+    key: str
+
+
+def compile_libraries(libraries: list[LibrarySource], cache_dir: Path, compiler: str,
+                      flags: tuple[str, ...]) -> list[Path]:
+    """Return the cached shared library of each entry, building the missing ones
+    concurrently (one compiler process each).
 
     Raises
     ------
@@ -92,18 +105,28 @@ def compile_library(source: str, name: str, key: str, cache_dir: Path, compiler:
         If the compiler fails (its stderr is part of the message).
     """
     cache_dir.mkdir(parents=True, exist_ok=True)
-    target = cache_dir / f"{name}_{key}.so"
-    if target.exists():
-        return target
+    targets = [cache_dir / f"{lib.name}_{lib.key}.so" for lib in libraries]
+    missing = [(lib, t) for lib, t in zip(libraries, targets, strict=True) if not t.exists()]
+    if not missing:
+        return targets
     with tempfile.TemporaryDirectory(dir=cache_dir, prefix=".build-") as tmp:
-        c_file = Path(tmp) / f"{name}.c"
-        c_file.write_text(source)
-        so_tmp = Path(tmp) / f"{name}.so"
-        cmd = [compiler, *flags, str(c_file), "-o", str(so_tmp), "-lm"]
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if proc.returncode != 0:
-            raise SolverError(
-                f"compiling the MPC solver failed ({' '.join(cmd)}): {proc.stderr.strip()}")
-        os.replace(so_tmp, target)  # atomic on one filesystem
-    (cache_dir / f"{name}_{key}.c").write_text(source)
-    return target
+        jobs = []
+        for lib, target in missing:
+            c_file = Path(tmp) / f"{lib.name}.c"
+            c_file.write_text(lib.source)
+            so_tmp = Path(tmp) / f"{lib.name}.so"
+            cmd = [compiler, *flags, str(c_file), "-o", str(so_tmp), "-lm"]
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                    text=True)
+            jobs.append((lib, target, so_tmp, cmd, proc))
+        failures = []
+        for _, _, _, cmd, proc in jobs:
+            _, stderr = proc.communicate()
+            if proc.returncode != 0:
+                failures.append(f"{' '.join(cmd)}: {stderr.strip()}")
+        if failures:
+            raise SolverError("compiling the MPC solver failed (" + "; ".join(failures) + ")")
+        for lib, target, so_tmp, _, _ in jobs:
+            os.replace(so_tmp, target)  # atomic on one filesystem
+            (cache_dir / f"{lib.name}_{lib.key}.c").write_text(lib.source)
+    return targets

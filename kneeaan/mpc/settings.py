@@ -61,11 +61,20 @@ class MpcSettings(FrozenModel):
     qp_dual_inf_tol: float = Field(1e-6, gt=0, description="qrqp dual_inf_tol")
     qp_constr_viol_tol: float = Field(1e-8, gt=0, description="qrqp constr_viol_tol")
     qp_max_iter: int = Field(
-        1000, ge=1, description="qrqp iteration limit (cold solves need hundreds)")
+        1000, ge=1, description="qrqp iteration limit of cold solves (after build/reset: "
+        "they need hundreds)")
+    qp_max_iter_tick: int = Field(
+        50, ge=1, description="qrqp iteration limit of the warm-started QPs of a tick: bounds "
+        "a tick's worst case (a cycling QP fails fast and the caller falls back)")
     qp_violation_tol: float = Field(
         1e-6, gt=0, description="largest QP bound/constraint residual accepted after a solve"
     )
-    compile_flags: tuple[str, ...] = ("-O3", "-march=native", "-fPIC", "-shared")
+    compile_flags: tuple[str, ...] = Field(
+        ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros",
+         "-fassociative-math", "-freciprocal-math", "-fno-semantic-interposition", "-fPIC",
+         "-shared"),
+        description="C compiler flags (NaN and inf keep their IEEE semantics: no "
+        "-ffast-math, the solver's finiteness checks rely on them)")
 
     @field_validator("theta_bounds", "theta_dot_bounds", "tau_bounds")
     @classmethod

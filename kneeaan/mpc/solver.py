@@ -1,12 +1,18 @@
 """The real-time MPC: build once (compiled and cached), then a cheap ``step`` per tick.
 
-``MpcSolver.build(settings, params)`` generates the SQP step of ``kneeaan.mpc.sqp`` to C,
-compiles and caches it (``kneeaan.mpc.codegen``) and binds it with ctypes
+``MpcSolver.build(settings, params)`` generates the SQP steps of ``kneeaan.mpc.sqp`` to C
+(one library), compiles and caches it (``kneeaan.mpc.codegen``) and binds it with ctypes
 (``kneeaan.mpc.binding``); without a C compiler it falls back, with a warning, to the
-interpreted casadi Function (same numbers, ~100× slower). ``step`` warm-starts from the
+interpreted casadi Functions (same numbers, ~100× slower). ``step`` warm-starts from the
 previous primal and dual solution shifted by one control period; the first step after
-``build``/``reset`` is converged from a cold start (DESIGN §5). Every solve is checked: the
-QP's return code, non-finite outputs and the QP's bound and constraint residuals.
+``build``/``reset`` is converged from a cold start (DESIGN §5).
+
+A tick first solves the hard-bounded QP (half the KKT system); it keeps that solution only
+when it is provably the soft-bounded QP's (every state-bound multiplier within the exact
+penalty ρ), else it solves the soft QP with slacks, and, if that fails, once more with
+cold multipliers (qrqp can cycle on a degenerate warm-started active set). While the plan
+uses slacks, ticks go to the soft QP directly. Every solve is checked: the QP's return
+code, non-finite outputs and the QP's bound and constraint residuals.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from kneeaan.model import KneeParams
 from kneeaan.mpc import codegen
 from kneeaan.mpc.binding import CompiledFunction
 from kneeaan.mpc.ocp import (
+    STAGE,
     OcpStructure,
     build_ocp,
     constants_vector,
@@ -35,15 +42,26 @@ from kneeaan.mpc.ocp import (
 from kneeaan.mpc.settings import MpcSettings
 from kneeaan.mpc.sqp import (
     INFO_COST,
+    INFO_DUAL_RATIO,
     INFO_MAX_SLACK,
     INFO_PROBE,
     INFO_QP_VIOLATION,
     INFO_STEP,
     N_INFO,
-    build_sqp_step,
+    build_hard_step,
+    build_soft_step,
 )
 
-FUNCTION_NAME = "kneeaan_mpc_sqp"
+#: The generated functions, in two libraries compiled concurrently: the tick's hard- and
+#: soft-bounded SQP steps (qrqp limit ``qp_max_iter_tick``) and the same two for cold
+#: solves after build/reset (``qp_max_iter``).
+TICK_LIBRARY, COLD_LIBRARY = "kneeaan_mpc_tick", "kneeaan_mpc_cold"
+HARD, SOFT = "kneeaan_mpc_hard", "kneeaan_mpc_soft"
+HARD_COLD, SOFT_COLD = "kneeaan_mpc_hard_cold", "kneeaan_mpc_soft_cold"
+#: Index of the cold input buffers as a source (sets 0 and 1 are the ping-pong outputs).
+COLD_SOURCE = 2
+#: A plan whose largest slack is at most this uses no slack: the next tick tries the hard QP.
+NO_SLACK = 1e-12
 
 
 class MpcStatus(StrEnum):
@@ -108,67 +126,98 @@ def _new_buffers(structure: OcpStructure) -> _Buffers:
 
 
 class _CompiledEngine:
+    """The generated functions of one library, called through raw ctypes."""
+
     backend = "compiled"
 
-    def __init__(self, function: CompiledFunction) -> None:
-        self._function = function
+    def __init__(self, functions: dict[str, CompiledFunction]) -> None:
+        self._functions = functions
 
-    def prepare(self, inputs, outputs):
-        return (self._function.pointer_array(inputs, outputs=False),
-                self._function.pointer_array(outputs, outputs=True))
-
-    def run(self, handle) -> int:
-        return self._function.call(handle[0], handle[1])
+    def prepare(self, name: str, inputs, outputs):
+        """A zero-argument callable evaluating ``name`` on these buffers (→ status)."""
+        return self._functions[name].bind(inputs, outputs)
 
 
 class _InterpretedEngine:
+    """The same functions run by casadi's virtual machine (no compiler)."""
+
     backend = "interpreted"
 
-    def __init__(self, function: ca.Function) -> None:
-        self._function = function
+    def __init__(self, functions: dict[str, ca.Function]) -> None:
+        self._functions = functions
 
-    def prepare(self, inputs, outputs):
-        return inputs, outputs
+    def prepare(self, name: str, inputs, outputs):
+        function = self._functions[name]
 
-    def run(self, handle) -> int:
-        inputs, outputs = handle
-        try:
-            values = self._function(*inputs)
-        except RuntimeError:
-            return 1
-        for out, value in zip(outputs, values, strict=True):
-            out[:] = np.asarray(value, dtype=float).ravel()
-        return 0
+        def run() -> int:
+            try:
+                values = function(*inputs)
+            except RuntimeError:
+                return 1
+            for out, value in zip(outputs, values, strict=True):
+                out[:] = np.asarray(value, dtype=float).ravel()
+            return 0
+
+        return run
+
+
+def _functions(settings: MpcSettings) -> dict[str, list[ca.Function]]:
+    """The generated functions by library."""
+    ocp = build_ocp(OcpStructure.from_settings(settings))
+    tick, cold = settings.qp_max_iter_tick, settings.qp_max_iter
+    return {
+        TICK_LIBRARY: [build_hard_step(ocp, settings, HARD, max_iter=tick),
+                       build_soft_step(ocp, settings, SOFT, max_iter=tick)],
+        COLD_LIBRARY: [build_hard_step(ocp, settings, HARD_COLD, max_iter=cold),
+                       build_soft_step(ocp, settings, SOFT_COLD, max_iter=cold)],
+    }
 
 
 class MpcSolver:
     """Compiled, warm-started MPC of DESIGN §5. Create with ``MpcSolver.build``."""
 
     def __init__(self, settings: MpcSettings, params: KneeParams, engine, *,
-                 library: Path | None) -> None:
+                 libraries: tuple[Path, ...] = ()) -> None:
         self.settings = settings
         self.params = params
         self.structure = OcpStructure.from_settings(settings)
-        self.library = library
+        #: compiled libraries (tick, cold); empty when interpreted
+        self.libraries = libraries
+        #: the tick's library (the one a loop calls), or None when interpreted
+        self.library = libraries[0] if libraries else None
         self._engine = engine
         n = settings.intervals
         self._n = n
         self._layout = param_layout(n)
         self._p = np.zeros(self.structure.n_p)
         self._p[self._layout.constants] = constants_vector(settings, params)
+        lay = self._layout
+        self._p_theta_ref = self._p[lay.theta_ref]
+        self._p_tau_h = self._p[lay.tau_h_hat]
+        self._p_mode_weight = self._p[lay.mode_weight]
         self._cold = _Buffers(*(np.zeros(b.size) for b in _new_buffers(self.structure)))
         self._sets = (_new_buffers(self.structure), _new_buffers(self.structure))
         cold_in = (self._cold.w_new, self._cold.lam_w_new, self._cold.lam_g_new, self._p)
-        # handles[(source, target)] with source "cold" or (set, "shift"|"same")
-        self._from_cold = engine.prepare(cold_in, self._sets[0])
-        self._from = {}
-        for j in (0, 1):
-            src = self._sets[j]
-            same = (src.w_new, src.lam_w_new, src.lam_g_new, self._p)
-            shift = (src.w_shift, src.lam_w_shift, src.lam_g_shift, self._p)
-            self._from[(j, "same")] = engine.prepare(same, self._sets[1 - j])
-            self._from[(j, "shift")] = engine.prepare(shift, self._sets[1 - j])
+        # _run[name][source][shift]: evaluate ``name`` on source set 0 or 1 (into the other
+        # set) or on the cold buffers (COLD_SOURCE, into set 0), shifted or not
+        self._run = {}
+        for name in (HARD, SOFT, HARD_COLD, SOFT_COLD):
+            handles = []
+            for j in (0, 1):
+                src = self._sets[j]
+                same = (src.w_new, src.lam_w_new, src.lam_g_new, self._p)
+                shifted = (src.w_shift, src.lam_w_shift, src.lam_g_shift, self._p)
+                handles.append((engine.prepare(name, same, self._sets[1 - j]),
+                                engine.prepare(name, shifted, self._sets[1 - j])))
+            from_cold = engine.prepare(name, cold_in, self._sets[0])
+            handles.append((from_cold, from_cold))
+            self._run[name] = handles
+        self._hard = self._run[HARD]
+        self._rti = settings.max_iterations == 1
+        self._violation_tol = settings.qp_violation_tol
         self._empty = np.zeros(0)
+        #: QP solves of the soft-bounded form (fallbacks from the hard one) since build
+        self.soft_solves = 0
         self.reset()
 
     # ------------------------------------------------------------------ construction
@@ -188,22 +237,28 @@ class MpcSolver:
             Where compiled libraries are cached (default ``codegen.default_cache_dir()``).
         """
         structure = OcpStructure.from_settings(settings)
-        function = build_sqp_step(build_ocp(structure), settings, FUNCTION_NAME)
+        functions = _functions(settings)
         compiler = codegen.find_compiler()
         if compiler is None:
             warnings.warn(
                 "kneeaan.mpc: no C compiler found ($CC, cc, gcc, clang); using the "
                 "interpreted casadi solver, about 100x slower than the compiled one and "
                 "not fit for a 500 Hz loop", RuntimeWarning, stacklevel=2)
-            return cls(settings, params, _InterpretedEngine(function), library=None)
-        source = codegen.generate_source(function)
+            engine = _InterpretedEngine({f.name(): f for group in functions.values()
+                                         for f in group})
+            return cls(settings, params, engine)
         flags = tuple(settings.compile_flags)
-        key = codegen.cache_key(source, structure, compiler, flags)
+        sources = []
+        for name, group in functions.items():
+            source = codegen.generate_source(group, name)
+            sources.append(codegen.LibrarySource(
+                source, name, codegen.cache_key(source, structure, compiler, flags)))
         directory = Path(cache_dir) if cache_dir is not None else codegen.default_cache_dir()
-        library = codegen.compile_library(source, FUNCTION_NAME, key, directory, compiler,
-                                          flags)
-        engine = _CompiledEngine(CompiledFunction(library, FUNCTION_NAME))
-        return cls(settings, params, engine, library=library)
+        paths = codegen.compile_libraries(sources, directory, compiler, flags)
+        engine = _CompiledEngine({
+            f.name(): CompiledFunction(path, f.name(), lib.name)
+            for lib, path in zip(sources, paths, strict=True) for f in functions[lib.name]})
+        return cls(settings, params, engine, libraries=tuple(paths))
 
     @property
     def backend(self) -> str:
@@ -214,8 +269,8 @@ class MpcSolver:
         """Forget the warm start: the next step is converged from a cold start."""
         self._current: int | None = None
         self._good: MpcResult | None = None
-        self._good_time = 0.0
         self._ticks_since_good = 0
+        self._try_hard = True
 
     # ------------------------------------------------------------------ per tick
     def step(self, theta: float, theta_dot: float, theta_ref: np.ndarray,
@@ -242,51 +297,26 @@ class MpcSolver:
         -------
         MpcResult
         """
-        p, lay = self._p, self._layout
+        p = self._p
         p[0] = theta
         p[1] = theta_dot
-        p[lay.theta_ref] = theta_ref
-        p[lay.tau_h_hat] = tau_h_hat
-        p[lay.mode_weight] = mode_weight
+        np.copyto(self._p_theta_ref, theta_ref)
+        np.copyto(self._p_tau_h, tau_h_hat)
+        np.copyto(self._p_mode_weight, mode_weight)
         settings = self.settings
-        run = self._engine.run
         t0 = time.perf_counter()
-        if self._current is None:
-            self._cold.w_new[:] = initial_guess(self.structure, theta, theta_dot, self.params,
-                                                settings)
-            self._cold.lam_w_new[:] = 0.0
-            self._cold.lam_g_new[:] = 0.0
-            rc = run(self._from_cold)
-            target = 0
-            limit = settings.first_solve_iterations
+        source = self._current
+        if source is None:
+            rc, target, iterations, converged = self._cold_solve(theta, theta_dot)
+        elif self._rti:
+            rc, target = self._iterate(source, shift)
+            iterations, converged = 1, True
         else:
-            source = self._current
-            rc = run(self._from[(source, "shift" if shift else "same")])
-            target = 1 - source
-            limit = settings.max_iterations
-        iterations = 1
-        if rc != 0 and self._current is not None:
-            rc = self._retry_without_duals(self._current, shift)
-            target = 0
-        out = self._sets[target]
-        info = out.info
-        converged = limit == 1
-        while rc == 0 and iterations < limit:
-            if info[INFO_STEP] < settings.step_tolerance:
-                converged = True
-                break
-            rc = run(self._from[(target, "same")])
-            if rc != 0:
-                rc = self._retry_without_duals(target, False)
-                target = 1
-            target = 1 - target
-            out = self._sets[target]
-            info = out.info
-            iterations += 1
-        else:
-            converged = converged or (rc == 0 and info[INFO_STEP] < settings.step_tolerance)
+            rc, target, iterations, converged = self._warm_solve(source, shift)
         solve_time = time.perf_counter() - t0
 
+        out = self._sets[target]
+        info = out.info.tolist()
         if rc != 0:
             status = MpcStatus.QP_FAILURE
         elif not math.isfinite(info[INFO_PROBE]):
@@ -299,18 +329,71 @@ class MpcSolver:
             status = MpcStatus.OK
         if status is MpcStatus.OK or status is MpcStatus.MAX_ITERATIONS:
             self._current = target
+            max_slack = info[INFO_MAX_SLACK]
             w = out.w_new.copy()
             n = self._n
             result = MpcResult(
-                float(w[2]), status, iterations, solve_time, float(info[INFO_COST]),
-                w[0::5], w[1::5], w[2:5 * n:5], 0.0, settings.dt_s,
-                float(info[INFO_MAX_SLACK]), float(info[INFO_QP_VIOLATION]))
+                w.item(2), status, iterations, solve_time, info[INFO_COST],
+                w[0::STAGE], w[1::STAGE], w[2:STAGE * n:STAGE], 0.0, settings.dt_s,
+                max_slack, info[INFO_QP_VIOLATION])
             self._good = result
             self._ticks_since_good = 0
             return result
         return self._failed(status, iterations, solve_time, info)
 
-    def _retry_without_duals(self, source: int, shift: bool) -> int:
+    def _cold_solve(self, theta: float, theta_dot: float) -> tuple[int, int, int, bool]:
+        """Converge from the cold guess (``first_solve_iterations``, ``qp_max_iter``)."""
+        settings = self.settings
+        self._cold.w_new[:] = initial_guess(self.structure, theta, theta_dot, self.params,
+                                            settings)
+        self._cold.lam_w_new.fill(0.0)
+        self._cold.lam_g_new.fill(0.0)
+        rc, target = self._iterate(COLD_SOURCE, False, HARD_COLD, SOFT_COLD)
+        iterations = 1
+        while rc == 0 and iterations < settings.first_solve_iterations:
+            if self._sets[target].info[INFO_STEP] < settings.step_tolerance:
+                return rc, target, iterations, True
+            rc, target = self._iterate(target, False, HARD_COLD, SOFT_COLD)
+            iterations += 1
+        return rc, target, iterations, rc == 0 and (
+            settings.first_solve_iterations == 1
+            or self._sets[target].info[INFO_STEP] < settings.step_tolerance)
+
+    def _warm_solve(self, source: int, shift: bool) -> tuple[int, int, int, bool]:
+        """``max_iterations`` SQP iterations from the previous solution."""
+        settings = self.settings
+        rc, target = self._iterate(source, shift)
+        iterations = 1
+        while rc == 0 and iterations < settings.max_iterations:
+            if self._sets[target].info[INFO_STEP] < settings.step_tolerance:
+                return rc, target, iterations, True
+            rc, target = self._iterate(target, False)
+            iterations += 1
+        return rc, target, iterations, (
+            rc == 0 and self._sets[target].info[INFO_STEP] < settings.step_tolerance)
+
+    def _iterate(self, source: int, shift: bool, hard: str = HARD,
+                 soft: str = SOFT) -> tuple[int, int]:
+        """One SQP iteration from ``source`` (set 0 or 1, or COLD_SOURCE): the hard QP
+        (unless the plan uses slacks), else the soft QP, else the soft QP with cold
+        multipliers. Returns (status, set holding the result)."""
+        target = 0 if source == COLD_SOURCE else 1 - source
+        info = self._sets[target].info
+        if self._try_hard:
+            rc = self._run[hard][source][shift]()
+            if (rc == 0 and info[INFO_DUAL_RATIO] <= 1.0
+                    and info[INFO_QP_VIOLATION] <= self._violation_tol):
+                return rc, target
+        self.soft_solves += 1
+        rc = self._run[soft][source][shift]()
+        if rc != 0 and source != COLD_SOURCE:
+            rc = self._retry_without_duals(source, shift, soft)
+            target, info = 0, self._sets[0].info
+        if rc == 0:
+            self._try_hard = info[INFO_MAX_SLACK] <= NO_SLACK
+        return rc, target
+
+    def _retry_without_duals(self, source: int, shift: bool, name: str) -> int:
         """Re-solve a failed QP from the same primal point with zero multipliers.
 
         qrqp can cycle on a degenerate warm-started active set (an exact-penalty corner:
@@ -319,15 +402,15 @@ class MpcSolver:
         """
         src = self._sets[source]
         self._cold.w_new[:] = src.w_shift if shift else src.w_new
-        self._cold.lam_w_new[:] = 0.0
-        self._cold.lam_g_new[:] = 0.0
-        return self._engine.run(self._from_cold)
+        self._cold.lam_w_new.fill(0.0)
+        self._cold.lam_g_new.fill(0.0)
+        return self._run[name][COLD_SOURCE][False]()
 
     def _failed(self, status: MpcStatus, iterations: int, solve_time: float,
-                info: np.ndarray) -> MpcResult:
+                info: list[float]) -> MpcResult:
         """A failed step: NaN torque, the last good plan and its age (never silent)."""
         self._ticks_since_good += 1
-        qp_violation = float(info[INFO_QP_VIOLATION]) if status is not MpcStatus.QP_FAILURE \
+        qp_violation = info[INFO_QP_VIOLATION] if status is not MpcStatus.QP_FAILURE \
             else math.nan
         good = self._good
         if good is None:
