@@ -1,6 +1,7 @@
 """``kneeaan run``: bad protocols refused before anything runs; manifest; --resume."""
 
 import json
+import os
 
 import pytest
 
@@ -178,6 +179,13 @@ def test_cli_run_interrupted_then_resumed(cli, tmp_path, monkeypatch):
     assert ea["condition"] == "EA" and ea["phases"]["extension"]["r_h"] > 0
     manifest = json.loads(open(payload["manifest_path"]).read())
     assert manifest["steps"][0]["logs"] == payload["steps"][0]["logs"]
+    # the complete run ends with the report of its session steps
+    report = payload["report"]
+    assert report.endswith("report.html") and os.path.getsize(report) > 10_000
+    numbers = json.loads(open(os.path.join(os.path.dirname(report), "report.json")).read())
+    assert [log["path"] for log in numbers["logs"]] == [
+        log for s in payload["steps"] if s["kind"] == "session" and s["status"] == "done"
+        for log in s["logs"]]
 
 
 def test_missing_profile_is_created_from_the_virtual_subject(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 import typer
 from rich.panel import Panel
@@ -85,6 +86,8 @@ def run(
                                   "unpaced (default: unpaced on the simulator, real time on "
                                   "hardware)."),
     seed: int = typer.Option(0, "--seed", help="Simulator seed of the first step."),
+    report: bool = typer.Option(True, "--report/--no-report", help="After a complete run, "
+                                "write the HTML report of its session steps."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object (manifest, "
                                   "every step's logs and results)."),
 ) -> None:
@@ -109,10 +112,26 @@ def run(
     operator = ConsoleOperator(yes=yes, quiet=json_out and yes)
     result = run_protocol(app_state.home, loaded, subject, options=options, operator=operator,
                           yes=yes, resume=resume)
+    report_path = _write_report(result) if report else None
     if json_out:
-        emit_json(result.to_json())
+        emit_json({**result.to_json(), "report": report_path})
     else:
         _print_summary(result)
+        if report_path is not None:
+            stderr_console.print(f"[bold]report:[/] {report_path}")
+            print(f"report: {report_path}")
+
+
+def _write_report(result) -> Path | None:
+    """Report of the session steps of a complete run, beside the run's manifest."""
+    from kneeaan.report.build import build_report
+
+    logs = [Path(log) for rec in result.manifest.steps if rec.kind == "session"
+            and rec.status == "done" for log in rec.logs]
+    if not result.manifest.complete or not logs:
+        return None
+    out_dir = result.manifest_path.parent.parent / "reports" / result.manifest_path.stem
+    return build_report(logs, out_dir).html_path
 
 
 def register(app: typer.Typer) -> None:
