@@ -17,12 +17,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
 
-from kneeaan.config import CONDITIONS, FrozenModel
+from kneeaan.config import CONDITIONS, FrozenModel, validate
 from kneeaan.control.flags import Flag
 from kneeaan.control.plan import Segment, SessionPlan, parse_segment_message, segment_message
 from kneeaan.control.realtime import (
@@ -40,7 +40,8 @@ from kneeaan.errors import ConfigError, KneeaanError, SafetyFault, check_option
 
 __all__ = [
     "Segment", "SessionPlan", "SessionResult", "LiveSnapshot", "SessionRequest",
-    "run_session", "run_subject_session", "segment_message", "parse_segment_message",
+    "DeviceSelection", "backend_options", "run_session", "run_subject_session",
+    "segment_message", "parse_segment_message",
 ]
 
 MODES = ("aan", "passive", "assist", "safety", "pd")
@@ -313,6 +314,96 @@ def _controller_failure(controller: ControllerProcess) -> KneeaanError:
 # a session for a subject, from the profile (what `kneeaan session` runs)
 
 
+class DeviceSelection(FrozenModel):
+    """Which HEBI actuator and LSL stream to use, overriding the device profile per session.
+
+    Attributes
+    ----------
+    hebi_family, hebi_name : str or None
+        The actuator as named in HEBI Scope (``--hebi-family``, ``--hebi-name``); each
+        replaces the profile's ``[hebi]`` value.
+    lsl_name, lsl_type, lsl_source_id : str or None
+        The EMG stream (``--lsl-name``, ``--lsl-type``, ``--lsl-source-id``). Giving any of
+        them replaces the profile's whole selection (the ones not given do not select);
+        channels, unit and scale still come from the profile's ``[emg_stream]``.
+    """
+
+    hebi_family: str | None = Field(None, min_length=1)
+    hebi_name: str | None = Field(None, min_length=1)
+    lsl_name: str | None = Field(None, min_length=1)
+    lsl_type: str | None = Field(None, min_length=1)
+    lsl_source_id: str | None = Field(None, min_length=1)
+
+    @property
+    def selects_lsl(self) -> bool:
+        """True if any LSL selector is given."""
+        return any(v is not None for v in (self.lsl_name, self.lsl_type, self.lsl_source_id))
+
+    def check(self, backend: str, emg: str) -> None:
+        """Refuse selectors for a device the session does not use (``ConfigError``)."""
+        if backend != "hebi" and (self.hebi_family or self.hebi_name):
+            raise ConfigError(f"--hebi-family/--hebi-name need --backend hebi, got backend "
+                              f"{backend!r}")
+        if emg != "lsl" and self.selects_lsl:
+            raise ConfigError(f"--lsl-name/--lsl-type/--lsl-source-id need --emg lsl, got emg "
+                              f"{emg!r}")
+
+
+def backend_options(backend: str, emg: str, device, law_config,
+                    devices: DeviceSelection = DeviceSelection()) -> dict[str, Any]:
+    """``BackendSpec.options`` of a session or calibration trial (see ``make_backend``).
+
+    Joint and torque limits and the rate come from the law configuration; on ``hebi`` the
+    actuator (family, name, command lifetime, lookup timeout) and the joint's zero
+    calibration from the device profile, on ``lsl`` the stream (selection, channels,
+    unit/scale, stale timeout) from the device profile, ``devices`` overriding both.
+
+    Parameters
+    ----------
+    backend, emg : str
+        ``sim``/``hebi`` and ``sim``/``lsl``.
+    device : kneeaan.storage.DeviceProfile or None
+    law_config : LawConfig
+    devices : DeviceSelection
+
+    Raises
+    ------
+    ConfigError
+        ``hebi`` without the actuator's family and name, or selectors for an unused device.
+    NotCalibratedError
+        ``hebi`` without a zero-angle calibration of the joint.
+    """
+    from kneeaan.storage import DeviceProfile, EmgStreamProfile
+
+    devices.check(backend, emg)
+    device = device if device is not None else DeviceProfile()
+    options: dict[str, Any] = {
+        "theta_limits_rad": list(law_config.safety.theta_limits_rad),
+        "torque_limit_nm": law_config.safety.tau_limit_nm,
+        "control_rate_hz": law_config.rate_hz,
+    }
+    if backend == "hebi":
+        hebi = device.hebi.backend_settings() if device.hebi is not None else {}
+        for key, given in (("family", devices.hebi_family), ("name", devices.hebi_name)):
+            if given is not None:
+                hebi[key] = given
+        if not hebi.get("family") or not hebi.get("name"):
+            raise ConfigError(
+                "--backend hebi needs the actuator's HEBI family and name: set family and "
+                "name in the [hebi] table of the device profile (`kneeaan devices zero "
+                "--family F --name N` stores them) or pass --hebi-family and --hebi-name")
+        options["hebi"] = hebi
+        options["joint"] = device.joint_calibration()
+    if emg == "lsl":
+        stream = device.emg_stream.model_dump() if device.emg_stream is not None else \
+            {"type": "EMG"}
+        if devices.selects_lsl:
+            stream.update(name=devices.lsl_name, type=devices.lsl_type,
+                          source_id=devices.lsl_source_id)
+        options["lsl"] = validate(EmgStreamProfile, stream, "EMG stream").backend_settings()
+    return options
+
+
 class SessionRequest(FrozenModel):
     """One ``kneeaan session`` call, validated.
 
@@ -334,6 +425,10 @@ class SessionRequest(FrozenModel):
     p_a, p_s, r_th : float or None
     adaptation : bool or None
     seed : int
+    devices : DeviceSelection
+        HEBI actuator / LSL stream overriding the device profile.
+    on_emg_fault : {"passive", "stop"} or None
+        Answer to an EMG fault (``SafetySettings.on_emg_fault``); None: ``passive``.
     """
 
     subject_id: str
@@ -351,6 +446,8 @@ class SessionRequest(FrozenModel):
     r_th: float | None = Field(None, ge=0, le=1)
     adaptation: bool | None = None
     seed: int = 0
+    devices: DeviceSelection = DeviceSelection()
+    on_emg_fault: Literal["passive", "stop"] | None = None
 
     def model_post_init(self, __context) -> None:
         if self.mode is not None:
@@ -369,6 +466,7 @@ class SessionRequest(FrozenModel):
         if not self.paced and self.backend != "sim":
             raise ConfigError("--fast (unpaced) runs only on the simulator backend 'sim', "
                               f"got backend {self.backend!r}")
+        self.devices.check(self.backend, self.emg)
 
 
 def _overrides(request: SessionRequest) -> dict[str, Any]:
@@ -380,6 +478,8 @@ def _overrides(request: SessionRequest) -> dict[str, Any]:
     law_faults = [f"{f.kind}@{f.at_s:g}" for f in request.faults if f.kind in LAW_FAULTS]
     if law_faults:
         overrides["faults"] = law_faults
+    if request.on_emg_fault is not None:
+        overrides["safety"] = {"on_emg_fault": request.on_emg_fault}
     return overrides
 
 
@@ -438,14 +538,8 @@ def run_subject_session(
     elif request.faults:
         raise ConfigError("--sim-fault needs the simulator backend 'sim', "
                           f"got backend {request.backend!r}")
-    options: dict[str, Any] = {
-        "theta_limits_rad": list(law_config.safety.theta_limits_rad),
-        "torque_limit_nm": law_config.safety.tau_limit_nm,
-        "control_rate_hz": law_config.rate_hz,
-    }
-    if request.backend == "hebi":
-        options["joint"] = {"zero_offset_rad": device.zero_offset_rad,
-                            "direction": device.direction}
+    options = backend_options(request.backend, request.emg, device, law_config,
+                              request.devices)
     backend = BackendSpec(
         kind=request.backend, emg=request.emg, condition=request.condition, seed=request.seed,
         virtual_subject=virtual, options=options,
@@ -471,6 +565,7 @@ def run_subject_session(
         "virtual_subject": virtual_name or "",
         "seed": request.seed,
         "sim_faults": [f"{f.kind}@{f.at_s:g}" for f in request.faults],
+        "backend_options": options,
     }
     log_path = store.new_session_path(request.subject_id, f"{mode}-{request.condition}")
     runner = session_runner or run_session

@@ -77,6 +77,22 @@ def _print(renderable) -> None:
     Console().print(renderable)
 
 
+def device_after_zero(device, result, family: str, name: str):
+    """The device profile with a zero calibration and the actuator it was made on.
+
+    The ``[hebi]`` table keeps its other settings; a different actuator replaces it.
+    """
+    from kneeaan.storage import DeviceProfile, HebiActuatorProfile
+
+    hebi = device.hebi
+    if hebi is None or (hebi.family, hebi.name) != (family, name):
+        hebi = HebiActuatorProfile(family=family, name=name)
+    return DeviceProfile.model_validate({
+        **dict(device), "zero_offset_rad": result.zero_offset_rad,
+        "direction": result.direction, "joint_travel_rad": result.travel_rad,
+        "joint_calibrated_at": result.calibrated_at, "hebi": hebi})
+
+
 def zero(
     family: str = typer.Option(..., "--family", help="HEBI family of the knee actuator."),
     name: str = typer.Option(..., "--name", help="HEBI name of the knee actuator."),
@@ -84,7 +100,8 @@ def zero(
     yes: bool = typer.Option(False, "--yes", help="Do not wait for Enter between poses."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
-    """Calibrate the joint zero angle (shank hanging) and direction into the device profile."""
+    """Calibrate the joint zero angle (shank hanging) and direction into the device profile
+    (with the actuator's family and name, which ``--backend hebi`` then uses)."""
     from kneeaan.hardware.hebi import HebiSettings, calibrate_joint, find_group
     from kneeaan.storage import ProfileStore
 
@@ -100,9 +117,7 @@ def zero(
             input()
 
     result = calibrate_joint(group, prompt, duration_s=duration)
-    path = store.save_device(device.model_copy(update={
-        "zero_offset_rad": result.zero_offset_rad, "direction": result.direction,
-    }))
+    path = store.save_device(device_after_zero(device, result, family, name))
     payload = {**result.model_dump(mode="json"), "profile_path": str(path)}
     if json_out:
         emit_json(payload)

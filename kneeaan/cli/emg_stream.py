@@ -6,7 +6,7 @@ import typer
 
 from kneeaan.cli.common import emit_json, stderr_console
 from kneeaan.config import CONDITIONS
-from kneeaan.errors import check_option
+from kneeaan.errors import ConfigError, check_option
 
 
 def emg_stream(
@@ -18,6 +18,9 @@ def emg_stream(
     name: str = typer.Option("kneeaan-emg", "--name", help="LSL stream name."),
     seed: int = typer.Option(0, "--seed", help="Simulator seed."),
     chunk: int = typer.Option(32, "--chunk", help="Samples per chunk (32 = 15.6 ms)."),
+    wait_for_consumer: float = typer.Option(None, "--wait-for-consumer", help="Send nothing "
+                                            "until a consumer (a session) connects, waiting "
+                                            "at most S seconds; it then gets every sample."),
     json_out: bool = typer.Option(False, "--json",
                                   help="At the end print one JSON object (samples sent)."),
 ) -> None:
@@ -26,6 +29,8 @@ def emg_stream(
     from kneeaan.hardware.sim import load_virtual_subject
 
     check_option("condition", condition, CONDITIONS)
+    if wait_for_consumer is not None and not 0 < wait_for_consumer <= 3600:
+        raise ConfigError(f"--wait-for-consumer must be in (0, 3600] s, got {wait_for_consumer:g}")
     subject = load_virtual_subject(virtual_subject)
     stderr_console.print(
         f"streaming {subject.name} ({condition}) as LSL stream {name!r}, type EMG, 2 ch, "
@@ -38,7 +43,8 @@ def emg_stream(
 
     try:
         publish_simulated_emg(subject, condition, name=name, duration_s=duration, seed=seed,
-                              chunk_samples=chunk, on_chunk=count)
+                              chunk_samples=chunk, on_chunk=count,
+                              wait_for_consumer_s=wait_for_consumer)
     except KeyboardInterrupt:
         stderr_console.print("stopped")
     if json_out:

@@ -8,7 +8,7 @@ import typer
 
 from kneeaan.cli.common import app_state, emit_json, stderr_console
 from kneeaan.control.realtime import parse_sim_fault
-from kneeaan.errors import ConfigError
+from kneeaan.errors import ConfigError, check_option
 
 
 def session(
@@ -35,6 +35,16 @@ def session(
     adaptation: bool = typer.Option(None, "--adaptation/--no-adaptation",
                                     help="Trajectory halting on/off (default: profile)."),
     seed: int = typer.Option(0, "--seed", help="Simulator seed."),
+    hebi_family: str = typer.Option(None, "--hebi-family", help="HEBI family of the knee "
+                                    "actuator (default: the device profile's [hebi])."),
+    hebi_name: str = typer.Option(None, "--hebi-name", help="HEBI name of the knee actuator "
+                                  "(default: the device profile's [hebi])."),
+    lsl_name: str = typer.Option(None, "--lsl-name", help="LSL EMG stream name; any --lsl-* "
+                                 "replaces the profile's [emg_stream] selection."),
+    lsl_type: str = typer.Option(None, "--lsl-type", help="LSL EMG stream type (TMSi: EEG)."),
+    lsl_source_id: str = typer.Option(None, "--lsl-source-id", help="LSL EMG source id."),
+    on_emg_fault: str = typer.Option(None, "--on-emg-fault", help="passive|stop: on an EMG "
+                                     "fault go on with the HTE off (default) or safe-stop."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object (log path "
                                   "and summary metrics) and no live view."),
 ) -> None:
@@ -42,19 +52,27 @@ def session(
     from pydantic import ValidationError
 
     from kneeaan.config import format_validation_error
-    from kneeaan.session import SessionRequest, run_subject_session
+    from kneeaan.session import DeviceSelection, SessionRequest, run_subject_session
 
     faults = tuple(parse_sim_fault(text) for text in (sim_fault or ()))
+    if on_emg_fault is not None:
+        check_option("--on-emg-fault", on_emg_fault, ("passive", "stop"))
     try:
+        devices = DeviceSelection(hebi_family=hebi_family, hebi_name=hebi_name,
+                                  lsl_name=lsl_name, lsl_type=lsl_type,
+                                  lsl_source_id=lsl_source_id)
         request = SessionRequest(
             subject_id=subject, mode=mode, condition=condition, duration_s=duration,
             preset=preset, backend=backend, emg=emg, paced=realtime,
             virtual_subject=virtual_subject, faults=faults, p_a=p_a, p_s=p_s, r_th=r_th,
-            adaptation=adaptation, seed=seed)
+            adaptation=adaptation, seed=seed, devices=devices, on_emg_fault=on_emg_fault)
     except ValidationError as err:
         message = format_validation_error(err, "kneeaan session")
         for field, option in (("duration_s", "--duration"), ("p_a", "--p-a"),
-                              ("p_s", "--p-s"), ("r_th", "--r-th")):
+                              ("p_s", "--p-s"), ("r_th", "--r-th"),
+                              ("hebi_family", "--hebi-family"), ("hebi_name", "--hebi-name"),
+                              ("lsl_name", "--lsl-name"), ("lsl_type", "--lsl-type"),
+                              ("lsl_source_id", "--lsl-source-id")):
             message = message.replace(f"{field}:", f"{option}:")
         raise ConfigError(message) from None
 

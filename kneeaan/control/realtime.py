@@ -103,23 +103,17 @@ FAULT_KINDS = BACKEND_FAULTS + LAW_FAULTS
 
 
 def parse_sim_fault(text: str) -> SimFault:
-    """Parse ``KIND@SECONDS`` (e.g. ``encoder-nan@3.5``); raise ``ConfigError`` otherwise."""
-    kind, sep, at = text.partition("@")
-    if not sep:
-        raise ConfigError(f"--sim-fault {text!r}: expected KIND@SECONDS, e.g. encoder-nan@3.5")
-    check_kind = kind.strip()
-    try:
-        errors.check_option("--sim-fault kind", check_kind, FAULT_KINDS)
-    except ConfigError as exc:
-        raise ConfigError(f"--sim-fault {text!r}: {exc}") from None
-    try:
-        at_s = float(at)
-    except ValueError:
-        raise ConfigError(f"--sim-fault {text!r}: time {at!r} is not a number of seconds") \
-            from None
-    if not np.isfinite(at_s) or at_s < 0:
-        raise ConfigError(f"--sim-fault {text!r}: time must be finite and >= 0 s")
-    return SimFault(kind=check_kind, at_s=at_s)
+    """Parse ``KIND@SECONDS`` (e.g. ``encoder-nan@3.5``) of any ``FAULT_KINDS``.
+
+    Raises
+    ------
+    ConfigError
+        See :func:`kneeaan.hardware.sim.parse_fault_spec`, which does the parsing.
+    """
+    from kneeaan.hardware.sim.faults import parse_fault_spec
+
+    kind, at_s = parse_fault_spec(text, FAULT_KINDS)
+    return SimFault(kind=kind, at_s=at_s)
 
 
 class BackendSpec(FrozenModel):
@@ -483,6 +477,7 @@ class RealtimeLoop:
                 start_ns = time.monotonic_ns()
                 if len(commands):
                     self._handle_commands(t_s)
+                    self._forward_law_events()  # stamped at the previous tick: before this one's
                 if start_ns - int(status["supervisor_beat_ns"][0]) > heartbeat_timeout_ns:
                     if not heartbeat_lost:
                         heartbeat_lost = True

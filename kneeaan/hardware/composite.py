@@ -83,12 +83,46 @@ class HardwareBackend:
             _close(self.emg)
 
 
+class _StartClockOnFirstRead:
+    """An ``EmgSource`` whose session clock is (re)started at its first ``read``.
+
+    The simulator's time is 0 at the first tick, while the EMG source was opened (and its
+    stream may have been flowing) a while before: restarting the clock then puts the EMG
+    timestamps on the plant's time axis (samples from before the first tick get negative
+    times).
+    """
+
+    def __init__(self, source: EmgSource, clock: SessionClock) -> None:
+        self.source = source
+        self.clock = clock
+        self.n_channels = source.n_channels
+        self._started = False
+
+    @property
+    def rate_hz(self) -> float:
+        return self.source.rate_hz
+
+    def open(self) -> None:
+        _open(self.source)
+        self._started = False
+
+    def read(self) -> EmgChunk:
+        if not self._started:
+            self.clock.start()
+            self._started = True
+        return self.source.read()
+
+    def close(self) -> None:
+        _close(self.source)
+
+
 class RehearsalBackend:
     """The simulator's plant and person with EMG from another source.
 
     The plant integrates in simulated time; the EMG source is real time, so run it paced.
-    ``ground_truth()`` is the simulator's person, whose torque does not come from the
-    external EMG.
+    The session clock the EMG is stamped on restarts at the first EMG read (the first
+    tick), where the plant's time is 0. ``ground_truth()`` is the simulator's person, whose
+    torque does not come from the external EMG.
 
     Parameters
     ----------
@@ -106,7 +140,7 @@ class RehearsalBackend:
         self.clock = clock
         self.name = f"{plant.name}+external-emg"
         self.actuator = plant.actuator
-        self.emg = emg
+        self.emg = emg if clock is None else _StartClockOnFirstRead(emg, clock)
 
     def open(self) -> None:
         """Open the plant, start the clock, then open the EMG source."""

@@ -86,7 +86,8 @@ def make_backend(
         The actuator. A ``kneeaan.control.realtime.BackendSpec`` (anything with ``kind``,
         ``emg``, ``condition``, ``seed``, ``virtual_subject``, ``simulator`` and
         ``options``) is unpacked: its ``options`` carry the keyword arguments below by name
-        (``OPTION_KEYS``) as JSON data.
+        (``OPTION_KEYS``) as JSON data (``kneeaan.session.backend_options`` builds them
+        from the device profile); ``hebi_group`` may still be given.
     emg : {"sim", "lsl"}
         The EMG source.
     condition : str
@@ -124,7 +125,7 @@ def make_backend(
         ``backend="hebi"`` without a joint calibration.
     """
     if not isinstance(backend, str):
-        return _from_spec(backend)
+        return _from_spec(backend, hebi_group)
     check_option("backend", backend, BACKENDS)
     check_option("emg", emg, EMG_SOURCES)
     clock = SessionClock()
@@ -175,7 +176,7 @@ def make_backend(
     return HardwareBackend("hebi", actuator, emg_source, clock)
 
 
-def _from_spec(spec) -> Backend:
+def _from_spec(spec, hebi_group=None) -> Backend:
     options = dict(getattr(spec, "options", None) or {})
     unknown = sorted(set(options) - set(OPTION_KEYS))
     if unknown:
@@ -189,5 +190,6 @@ def _from_spec(spec) -> Backend:
         options["emg_envelope_mv"] = tuple(options["emg_envelope_mv"])
     return make_backend(
         spec.kind, spec.emg, condition=spec.condition, seed=spec.seed,
-        virtual_subject=spec.virtual_subject, simulator=spec.simulator or None, **options,
+        virtual_subject=spec.virtual_subject, simulator=spec.simulator or None,
+        hebi_group=hebi_group, **options,
     )

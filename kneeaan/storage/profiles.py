@@ -15,30 +15,33 @@ from pydantic import AfterValidator, AwareDatetime, Field, FiniteFloat, model_va
 
 from kneeaan import __version__
 from kneeaan.config import FrozenModel
+from kneeaan.control.modes import MODES, REQUIREMENTS, ModeName
 from kneeaan.errors import NotCalibratedError, check_option
 from kneeaan.model import KneeParams
 from kneeaan.storage.paths import validate_name
 
 SCHEMA_VERSION = 1
+#: Device profile schema: 2 added ``hebi``, ``emg_stream`` and the joint calibration's
+#: ``joint_travel_rad`` / ``joint_calibrated_at``; version 1 files load unchanged.
+DEVICE_SCHEMA_VERSION = 2
 
 Sex = Literal["female", "male", "other", "unspecified"]
-Mode = Literal["aan", "passive", "assist", "safety", "pd"]
+Mode = ModeName
 Preset = Literal["safe", "paper"]
 CalibrationKind = Literal["exo", "limb", "hte"]
 Source = Literal["identified", "ground-truth"]
 
 SEXES: tuple[str, ...] = get_args(Sex)
-MODES: tuple[str, ...] = get_args(Mode)
 PRESETS: tuple[str, ...] = get_args(Preset)
 CALIBRATION_KINDS: tuple[str, ...] = get_args(CalibrationKind)
 
-#: Which calibrations each control mode needs before it may start (DESIGN §6).
+#: Calibration steps each control mode needs before it may start (DESIGN §6): the law's
+#: requirements (``kneeaan.control.modes.REQUIREMENTS``) in terms of steps — the knee model
+#: comes from the exoskeleton and the limb identification.
+_STEPS_OF = {"knee": ("exo", "limb"), "hte": ("hte",)}
 REQUIRED_CALIBRATIONS: dict[str, tuple[str, ...]] = {
-    "aan": ("exo", "limb", "hte"),
-    "assist": ("exo", "limb", "hte"),
-    "safety": ("exo", "limb", "hte"),
-    "passive": ("exo", "limb"),
-    "pd": (),
+    mode: tuple(step for need in needs for step in _STEPS_OF[need])
+    for mode, needs in REQUIREMENTS.items()
 }
 
 SubjectId = Annotated[str, AfterValidator(lambda v: validate_name(v, "subject ID"))]
@@ -361,34 +364,127 @@ class SubjectProfile(FrozenModel):
             )
 
 
+class HebiActuatorProfile(FrozenModel):
+    """The knee actuator as named in HEBI Scope (device profile ``[hebi]``).
+
+    Parameters
+    ----------
+    family, name : str
+        HEBI family and name of the module (no default: guessing would pick up another
+        lab's module).
+    command_lifetime_s : float
+        The module drops a command older than this, s (4 ms–1 s): a dead controller
+        cannot leave torque applied for longer.
+    lookup_timeout_s : float
+        How long to look for the module on the network, s.
+    """
+
+    family: str = Field(min_length=1)
+    name: str = Field(min_length=1)
+    command_lifetime_s: Annotated[FiniteFloat, Field(ge=0.004, le=1.0)] = 0.05
+    lookup_timeout_s: Annotated[FiniteFloat, Field(gt=0, le=60)] = 2.0
+
+    def backend_settings(self) -> dict:
+        """The ``hebi`` backend option (``kneeaan.hardware.hebi.HebiSettings`` data)."""
+        return self.model_dump(mode="json")
+
+
+class EmgStreamProfile(FrozenModel):
+    """The amplifier's Lab Streaming Layer stream (device profile ``[emg_stream]``).
+
+    At least one of ``name``, ``type`` and ``source_id`` selects the stream; every one
+    given must match (TMSi's LSL writer declares type ``EEG``).
+
+    Parameters
+    ----------
+    name, type, source_id : str or None
+        LSL stream name, type and source id.
+    channels : (int or str, int or str)
+        Extensor (vastus medialis) and flexor (biceps femoris) channel: index or label.
+    unit : str or None
+        Unit of the samples when the stream declares none (or a wrong one): ``V``,
+        ``mV``, ``uV``...
+    scale_to_mv : float or None
+        Explicit factor to mV; overrides every unit.
+    stale_timeout_s : float
+        No sample for this long is a stale stream (EMG fault), s; must exceed the
+        amplifier's block interval.
+    resolve_timeout_s : float
+        How long to look for the stream, s.
+    """
+
+    name: str | None = Field(None, min_length=1)
+    type: str | None = Field(None, min_length=1)
+    source_id: str | None = Field(None, min_length=1)
+    channels: tuple[int | str, int | str] = (0, 1)
+    unit: str | None = None
+    scale_to_mv: Positive | None = None
+    stale_timeout_s: Annotated[FiniteFloat, Field(gt=0, le=5)] = 0.05
+    resolve_timeout_s: Annotated[FiniteFloat, Field(gt=0, le=60)] = 2.0
+
+    @model_validator(mode="after")
+    def _selects_a_stream(self):
+        if self.name is None and self.type is None and self.source_id is None:
+            raise ValueError("give at least one of name, type and source_id")
+        return self
+
+    def backend_settings(self) -> dict:
+        """The ``lsl`` backend option (``kneeaan.hardware.lsl.LslSettings`` data); the
+        selectors not given are passed as None so that only the given ones select."""
+        return self.model_dump(mode="json")
+
+
 class DeviceProfile(FrozenModel):
     """The exoskeleton's profile (``device/profile.toml``).
 
     Parameters
     ----------
-    schema_version : 1
+    schema_version : {2}
+        Files of version 1 (no ``hebi``, ``emg_stream``, ``joint_*``) load and are
+        written back as version 2.
     device_id : str
     exo : ExoCalibration or None
     zero_offset_rad : float
         Encoder reading at θ = 0 (shank hanging), rad.
     direction : {1, -1}
         Sign that maps the encoder to θ positive in extension.
+    joint_travel_rad : float or None
+        Travel measured by the zero calibration (``kneeaan devices zero``), rad.
+    joint_calibrated_at : datetime or None
+        When the zero calibration ran; None: the joint was never zero-calibrated (the
+        ``hebi`` backend refuses to start).
     torque_limit_nm : float
         Hard |τe| limit of the device, N·m.
     theta_bounds : (float, float)
         Allowed joint range, rad.
+    hebi : HebiActuatorProfile or None
+        The knee actuator on the network (``--backend hebi``).
+    emg_stream : EmgStreamProfile or None
+        The amplifier's LSL stream (``--emg lsl``; None: the first stream of type EMG).
     history : tuple of CalibrationRecord
         Replaced exoskeleton calibrations, oldest first.
     """
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = DEVICE_SCHEMA_VERSION
     device_id: DeviceId = "default"
     exo: ExoCalibration | None = None
     zero_offset_rad: FiniteFloat = 0.0
     direction: Literal[1, -1] = 1
+    joint_travel_rad: Positive | None = None
+    joint_calibrated_at: AwareDatetime | None = None
     torque_limit_nm: Positive = 25.0
     theta_bounds: tuple[FiniteFloat, FiniteFloat] = (0.0, 1.4)
+    hebi: HebiActuatorProfile | None = None
+    emg_stream: EmgStreamProfile | None = None
     history: tuple[CalibrationRecord, ...] = ()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _upgrade(cls, data):
+        # version 1 had a subset of the fields of version 2, with the same meaning
+        if isinstance(data, dict) and data.get("schema_version") == 1:
+            data = {**data, "schema_version": DEVICE_SCHEMA_VERSION}
+        return data
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -408,3 +504,21 @@ class DeviceProfile(FrozenModel):
         """A copy with a new exoskeleton calibration; the old one goes to ``history``."""
         history = _pushed(self.history, "exo", self.exo, replaced_at)
         return type(self)(**{**dict(self), "exo": exo, "history": history})
+
+    def joint_calibration(self) -> dict:
+        """The ``joint`` backend option (``kneeaan.hardware.hebi.JointCalibration`` data).
+
+        Raises
+        ------
+        NotCalibratedError
+            The joint was never zero-calibrated.
+        """
+        if self.joint_calibrated_at is None or self.joint_travel_rad is None:
+            raise NotCalibratedError(
+                "the device profile has no zero-angle calibration of the joint (needed by "
+                "--backend hebi); run `kneeaan devices zero --family F --name N` with the "
+                "exoskeleton empty"
+            )
+        return {"zero_offset_rad": self.zero_offset_rad, "direction": self.direction,
+                "travel_rad": self.joint_travel_rad,
+                "calibrated_at": self.joint_calibrated_at.isoformat(timespec="seconds")}

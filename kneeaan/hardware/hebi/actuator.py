@@ -312,8 +312,10 @@ class HebiActuator:
         self.last_command_nm = tau
 
     def relax(self) -> None:
-        """Command zero torque (the SEA's transparent state)."""
-        self.command_torque(0.0)
+        """Command zero torque (the SEA's transparent state); nothing before ``open()``
+        found the module (there is nothing to relax)."""
+        if self._group is not None:
+            self.command_torque(0.0)
 
     def log_reference(self, theta_ref: float, theta_dot_ref: float) -> None:
         """Write the reference into HEBI's .hbl log as a user state (when it is logging)."""

@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from kneeaan.errors import ConfigError
+from kneeaan.errors import ConfigError, DeviceNotFoundError
 from kneeaan.hardware.lsl._sdk import import_pylsl
 from kneeaan.trajectory import SinusoidReference
 
@@ -122,6 +122,7 @@ def publish_simulated_emg(
     settings=None,
     on_chunk: Callable[[int, float], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    wait_for_consumer_s: float | None = None,
 ) -> int:
     """Publish the virtual subject's EMG on LSL in real time.
 
@@ -144,6 +145,9 @@ def publish_simulated_emg(
         ``on_chunk(samples_sent, stream_time_s)`` after each chunk.
     should_stop : callable, optional
         Polled after each chunk; True ends the stream.
+    wait_for_consumer_s : float, optional
+        Publish nothing until an inlet has connected (waiting at most this long, s), so
+        that the consumer receives the stream from its first sample; None: start at once.
 
     Returns
     -------
@@ -164,6 +168,9 @@ def publish_simulated_emg(
         {"virtual_subject": subject.name, "condition": condition, "seed": str(seed)},
     )
     outlet = pylsl.StreamOutlet(info, chunk_size=chunk_samples)
+    if wait_for_consumer_s is not None and not outlet.wait_for_consumers(wait_for_consumer_s):
+        raise DeviceNotFoundError(f"LSL stream {name!r}: no consumer connected within "
+                                  f"{wait_for_consumer_s:g} s")
     chunks = simulated_emg_chunks(subject, condition, seed=seed, chunk_samples=chunk_samples,
                                   settings=settings)
     start_lsl = pylsl.local_clock()

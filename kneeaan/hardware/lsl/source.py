@@ -83,7 +83,7 @@ class LslEmgSource:
         self.sync_offset_s = 0.0
         self._index = np.array([0, 1])
         self._raw = np.zeros((0, 0), dtype=np.float32)
-        self._lsl_to_session_s = 0.0
+        self._lsl_to_monotonic_s = 0.0
         self._last_arrival_s = 0.0
         self._empty_t = np.zeros(0)
         self._empty_samples = np.zeros((0, 2))
@@ -142,10 +142,10 @@ class LslEmgSource:
         self._inlet = inlet
         if self._own_clock:
             self._clock.start()
-        before = self._clock.now()
+        before = time.monotonic()
         lsl_now = pylsl.local_clock()
-        after = self._clock.now()
-        self._lsl_to_session_s = 0.5 * (before + after) - lsl_now - self.sync_offset_s
+        after = time.monotonic()
+        self._lsl_to_monotonic_s = 0.5 * (before + after) - lsl_now - self.sync_offset_s
         self._last_arrival_s = time.monotonic()
 
     def _channel_index(self, channel, meta, n_stream: int, where: str) -> int:
@@ -181,8 +181,9 @@ class LslEmgSource:
 
     @property
     def lsl_to_session_s(self) -> float:
-        """Added to a (clock-synchronised) LSL timestamp gives session time, s."""
-        return self._lsl_to_session_s
+        """Added to a (clock-synchronised) LSL timestamp gives session time, s (follows the
+        session clock when it is restarted)."""
+        return self._lsl_to_monotonic_s - self._clock.origin_monotonic_s
 
     # -- the tick -----------------------------------------------------------------------
 
@@ -213,7 +214,7 @@ class LslEmgSource:
         stale = self.lost or now - self._last_arrival_s > self.settings.stale_timeout_s
         if k == 0:
             return EmgChunk(self._empty_t, self._empty_samples, stale)
-        t_s = stamps + self._lsl_to_session_s
+        t_s = stamps + (self._lsl_to_monotonic_s - self._clock.origin_monotonic_s)
         samples_mv = self._raw[:k, self._index] * self.scale_mv
         return EmgChunk(t_s, samples_mv, stale)
 

@@ -59,6 +59,9 @@ def make_fault(kind: str, at_s: float, duration_s: float | None = None) -> Sched
 def parse_fault_spec(spec: str, allowed: tuple[str, ...] = SIM_FAULT_KINDS) -> tuple[str, float]:
     """Parse ``KIND@SECONDS`` (the CLI's ``--sim-fault``) into ``(kind, at_s)``.
 
+    The one parser of ``--sim-fault`` (``kneeaan simulate`` and, through
+    ``kneeaan.control.realtime.parse_sim_fault``, ``kneeaan session``).
+
     Parameters
     ----------
     spec : str
@@ -66,16 +69,25 @@ def parse_fault_spec(spec: str, allowed: tuple[str, ...] = SIM_FAULT_KINDS) -> t
     allowed : tuple of str
         Kinds accepted (the session adds the controller's ``solver-failure`` and
         ``overrun``).
+
+    Raises
+    ------
+    ConfigError
+        No ``@``, an unknown kind, or a time that is not a finite number >= 0 s.
     """
     kind, sep, when = spec.partition("@")
     if not sep:
-        raise ConfigError(f"--sim-fault: expected KIND@SECONDS (e.g. emg-dropout@3.5), "
-                          f"got {spec!r}")
-    check_option("--sim-fault kind", kind, allowed)
+        raise ConfigError(f"--sim-fault {spec!r}: expected KIND@SECONDS, e.g. emg-dropout@3.5")
+    kind = kind.strip()
+    try:
+        check_option("--sim-fault kind", kind, allowed)
+    except ConfigError as exc:
+        raise ConfigError(f"--sim-fault {spec!r}: {exc}") from None
     try:
         at_s = float(when)
     except ValueError:
-        raise ConfigError(f"--sim-fault {spec!r}: SECONDS must be a number, got {when!r}") from None
+        raise ConfigError(f"--sim-fault {spec!r}: time {when!r} is not a number of seconds") \
+            from None
     if not math.isfinite(at_s) or at_s < 0:
-        raise ConfigError(f"--sim-fault {spec!r}: SECONDS must be >= 0, got {when!r}")
+        raise ConfigError(f"--sim-fault {spec!r}: time must be finite and >= 0 s")
     return kind, at_s
