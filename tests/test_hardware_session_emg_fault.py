@@ -47,3 +47,65 @@ def test_stale_emg_turns_the_hte_off_and_stops_only_when_configured(answer):
 def test_on_emg_fault_is_validated():
     with pytest.raises(ValueError, match="on_emg_fault"):
         SafetySettings(on_emg_fault="ignore")
+
+
+@pytest.fixture(scope="module")
+def pd_config(tmp_path_factory):
+    from kneeaan.cli import main as cli_main
+    from kneeaan.control.law import law_config_from_profiles
+    from kneeaan.storage import ProfileStore
+
+    home = tmp_path_factory.mktemp("home")
+    try:
+        cli_main(["--home", str(home), "subject", "new", "S1", "--from-virtual", "paper-S1"])
+    except SystemExit as done:
+        assert not done.code
+    store = ProfileStore(home)
+    return lambda answer: law_config_from_profiles(
+        store.load_subject("S1"), store.load_device(), mode="pd",
+        overrides={"safety": {"on_emg_fault": answer}})
+
+
+@pytest.mark.parametrize("answer", ["passive", "stop"])
+def test_simulated_dropout_in_a_two_trial_session(pd_config, tmp_path, answer):
+    """The same answer on the simulator's EMG path, across a trial boundary, with the
+    log's events in time order and each boundary at its tick."""
+    from kneeaan.control.plan import Segment, SessionPlan
+    from kneeaan.control.realtime import BackendSpec, LoopSettings, SimFault
+    from kneeaan.hardware.sim import load_virtual_subject
+    from kneeaan.inprocess import run_session_in_process
+    from kneeaan.storage import read_session_log
+    from kneeaan.trajectory import SinusoidReference
+
+    plan = SessionPlan(segments=(
+        Segment(label="slow", duration_s=1.0),
+        Segment(label="fast", duration_s=1.0, reference=SinusoidReference(frequency_hz=0.5))))
+    backend = BackendSpec(virtual_subject=load_virtual_subject("paper-S1").model_dump(
+        mode="json"), faults=(SimFault(kind="emg-dropout", at_s=1.5),))
+    attrs = {"subject_id": "S1", "mode": "pd", "condition": "R", "backend": "sim"}
+    result = run_session_in_process(plan, law_config=pd_config(answer),
+                                    log_path=tmp_path / "s.h5", attrs=attrs,
+                                    backend=backend, loop=LoopSettings(paced=False))
+    log = read_session_log(result.log_path)
+    times = [t for t, _, _ in log.events]
+    assert times == sorted(times)
+    boundaries = [(t, k, m.split()[0]) for t, k, m in log.events if k.startswith("trial")]
+    t_fault = next(t for t, k, _ in log.events if k == "emg-fault")
+    assert 1.5 <= t_fault <= 1.6  # the simulator's stale timeout
+    tau_h = log.control["tau_h_hat"]
+    after = log.control["t"] > t_fault
+    assert np.all(tau_h[after] == 0.0) and np.ptp(tau_h[~after]) > 0.5
+    if answer == "passive":
+        assert result.completed
+        assert boundaries == [(0.0, "trial-start", "label=slow"), (1.0, "trial-end", "label=slow"),
+                              (1.0, "trial-start", "label=fast"), (2.0, "trial-end", "label=fast")]
+    else:
+        assert not result.completed
+        assert boundaries[:3] == [(0.0, "trial-start", "label=slow"),
+                                  (1.0, "trial-end", "label=slow"),
+                                  (1.0, "trial-start", "label=fast")]
+        assert len(boundaries) == 4 and boundaries[3][1:] == ("trial-end", "label=fast")
+        t_end, message = next((t, m) for t, k, m in log.events if k == "trial-end" and t > 1.0)
+        assert "interrupted=1" in message
+        assert t_end == pytest.approx(t_fault + 0.2, abs=0.003)  # the safe-stop ramp
+        assert log.control["tau_e"][-1] == 0.0
