@@ -3,12 +3,15 @@
 A plant made from ``kneeaan.model.rk4_step`` (4 RK4 substeps per 2 ms tick) with the
 device's velocity estimate (differentiation + first-order 5 Hz low-pass, DESIGN §1.6) runs
 the paper's sinusoid under the MPC; the time of every ``MpcSolver.step`` call is measured
-around the Python call. At evenly spaced ticks the same instance is solved to convergence
-with IPOPT: the relative sub-optimality of the MPC's plan and IPOPT's own solve time.
+around the Python call. By default the garbage collector is off during the timed loop, as
+in the controller process (DESIGN §4: no garbage collection in steady state). At evenly
+spaced ticks the same instance is solved to convergence with IPOPT: the relative
+sub-optimality of the MPC's plan and IPOPT's own solve time.
 """
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -53,6 +56,8 @@ class ClosedLoopBenchmark(NamedTuple):
     theta_range_rad: tuple[float, float]
     theta_dot_range_rad_s: tuple[float, float]
     failures: int
+    soft_solves: int
+    gc_disabled: bool
     suboptimality: np.ndarray
     ipopt_us: np.ndarray
 
@@ -70,6 +75,8 @@ class ClosedLoopBenchmark(NamedTuple):
             "theta_range_rad": list(self.theta_range_rad),
             "theta_dot_range_rad_s": list(self.theta_dot_range_rad_s),
             "failures": self.failures,
+            "soft_qp_solves": self.soft_solves,
+            "gc_disabled": self.gc_disabled,
             "suboptimality_max": float(np.max(self.suboptimality)),
             "suboptimality_median": float(np.median(self.suboptimality)),
             "ipopt_us": stats(self.ipopt_us),
@@ -79,7 +86,8 @@ class ClosedLoopBenchmark(NamedTuple):
 def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINED, *,
                     ticks: int = 10_000, compare_every: int = 500,
                     cache_dir=None, velocity_cutoff_hz: float = 5.0,
-                    progress: Callable[[int], None] | None = None) -> ClosedLoopBenchmark:
+                    progress: Callable[[int], None] | None = None,
+                    disable_gc: bool = True) -> ClosedLoopBenchmark:
     """Run the paper's sinusoid under the MPC for ``ticks`` ticks (m = 1, no human).
 
     Parameters
@@ -94,6 +102,9 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
         Every this many ticks (after a 50-tick warm-up) the instance is re-solved with IPOPT.
     progress : callable, optional
         Called with the number of ticks done, every 500 ticks.
+    disable_gc : bool
+        Run the loop with the garbage collector off (collected once before), as the
+        controller process does; it is restored afterwards.
     """
     solver = MpcSolver.build(settings, params, cache_dir=cache_dir)
     reference_solver = ReferenceSolver(settings, params)
@@ -113,34 +124,42 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
     subopt, ipopt_us = [], []
     failures = 0
     perf = time.perf_counter_ns
-    for i in range(ticks):
-        t = i * tick
-        theta_ref = reference.theta(t + offsets)
-        t0 = perf()
-        result = solver.step(theta_meas, theta_dot_meas, theta_ref, tau_h, mode_weight)
-        solve_us[i] = (perf() - t0) * 1e-3
-        if not result.ok:
-            failures += 1
-            tau_e = result.planned_torque(result.plan_age_s)
-        else:
-            tau_e = result.tau_e
-        if i >= 50 and (i - 50) % compare_every == 0:
-            ref = reference_solver.solve(theta_meas, theta_dot_meas, theta_ref, tau_h,
-                                         mode_weight)
-            mine = reference_solver.objective_of_plan(result.u_plan, theta_meas,
-                                                      theta_dot_meas, theta_ref, tau_h,
-                                                      mode_weight)
-            subopt.append((mine - ref.objective) / max(abs(ref.objective), 1e-12))
-            ipopt_us.append(ref.solve_time_s * 1e6)
-        errors[i] = x[0] - theta_ref[0]
-        thetas[i], theta_dots[i], taus[i] = x[0], x[1], tau_e
-        x = rk4_step(x, tau_e, 0.0, params, tick, 4)
-        theta_meas = float(x[0])
-        theta_dot_meas = velocity.update(theta_meas)
-        if progress is not None and (i + 1) % 500 == 0:
-            progress(i + 1)
+    gc_was_enabled = gc.isenabled()
+    if disable_gc:
+        gc.collect()
+        gc.disable()
+    try:
+        for i in range(ticks):
+            t = i * tick
+            theta_ref = reference.theta(t + offsets)
+            t0 = perf()
+            result = solver.step(theta_meas, theta_dot_meas, theta_ref, tau_h, mode_weight)
+            solve_us[i] = (perf() - t0) * 1e-3
+            if not result.ok:
+                failures += 1
+                tau_e = result.planned_torque(result.plan_age_s)
+            else:
+                tau_e = result.tau_e
+            if i >= 50 and (i - 50) % compare_every == 0:
+                ref = reference_solver.solve(theta_meas, theta_dot_meas, theta_ref, tau_h,
+                                             mode_weight)
+                mine = reference_solver.objective_of_plan(result.u_plan, theta_meas,
+                                                          theta_dot_meas, theta_ref, tau_h,
+                                                          mode_weight)
+                subopt.append((mine - ref.objective) / max(abs(ref.objective), 1e-12))
+                ipopt_us.append(ref.solve_time_s * 1e6)
+            errors[i] = x[0] - theta_ref[0]
+            thetas[i], theta_dots[i], taus[i] = x[0], x[1], tau_e
+            x = rk4_step(x, tau_e, 0.0, params, tick, 4)
+            theta_meas = float(x[0])
+            theta_dot_meas = velocity.update(theta_meas)
+            if progress is not None and (i + 1) % 500 == 0:
+                progress(i + 1)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     return ClosedLoopBenchmark(
         n, ticks, solve_us, float(np.sqrt(np.mean(errors**2))), float(np.max(np.abs(taus))),
         (float(thetas.min()), float(thetas.max())),
-        (float(theta_dots.min()), float(theta_dots.max())), failures, np.array(subopt),
-        np.array(ipopt_us))
+        (float(theta_dots.min()), float(theta_dots.max())), failures, solver.soft_solves,
+        disable_gc, np.array(subopt), np.array(ipopt_us))

@@ -22,7 +22,9 @@ class MpcSettings(FrozenModel):
 
     horizon_s: float = Field(0.2, gt=0, le=5.0, description="prediction horizon, s")
     intervals: int = Field(20, ge=2, le=400, description="shooting intervals N")
-    rk4_steps: int = Field(2, ge=1, le=20, description="RK4 steps per shooting interval")
+    rk4_steps: int = Field(
+        1, ge=1, le=20, description="RK4 steps per shooting interval (1 at the default "
+        "10 ms interval: ≤ 4e-7 rad, rad/s from the exact flow per interval, docs/mpc.md)")
     w_theta: float = Field(1e4, gt=0, description="tracking weight, 1/rad²")
     w_tau: float = Field(0.1, gt=0, description="torque weight, 1/(N·m)²")
     terminal_weight: float = Field(

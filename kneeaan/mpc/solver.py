@@ -18,10 +18,10 @@ code, non-finite outputs and the QP's bound and constraint residuals.
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from enum import StrEnum
 from pathlib import Path
+from time import perf_counter
 from typing import NamedTuple
 
 import casadi as ca
@@ -215,6 +215,8 @@ class MpcSolver:
         self._hard = self._run[HARD]
         self._rti = settings.max_iterations == 1
         self._violation_tol = settings.qp_violation_tol
+        self._dt_s = settings.dt_s
+        self._u_end = STAGE * n
         self._empty = np.zeros(0)
         #: QP solves of the soft-bounded form (fallbacks from the hard one) since build
         self.soft_solves = 0
@@ -300,20 +302,28 @@ class MpcSolver:
         p = self._p
         p[0] = theta
         p[1] = theta_dot
-        np.copyto(self._p_theta_ref, theta_ref)
-        np.copyto(self._p_tau_h, tau_h_hat)
-        np.copyto(self._p_mode_weight, mode_weight)
-        settings = self.settings
-        t0 = time.perf_counter()
+        self._p_theta_ref[:] = theta_ref
+        self._p_tau_h[:] = tau_h_hat
+        self._p_mode_weight[:] = mode_weight
+        t0 = perf_counter()
         source = self._current
         if source is None:
             rc, target, iterations, converged = self._cold_solve(theta, theta_dot)
         elif self._rti:
-            rc, target = self._iterate(source, shift)
+            # the hot path, inlined: the hard QP, kept when it is the exact-penalty QP's
+            target = 1 - source
+            if self._try_hard:
+                rc = self._hard[source][shift]()
+                info = self._sets[target].info
+                if not (rc == 0 and info[INFO_DUAL_RATIO] <= 1.0
+                        and info[INFO_QP_VIOLATION] <= self._violation_tol):
+                    rc, target = self._fallback(source, shift, SOFT)
+            else:
+                rc, target = self._fallback(source, shift, SOFT)
             iterations, converged = 1, True
         else:
             rc, target, iterations, converged = self._warm_solve(source, shift)
-        solve_time = time.perf_counter() - t0
+        solve_time = perf_counter() - t0
 
         out = self._sets[target]
         info = out.info.tolist()
@@ -321,7 +331,7 @@ class MpcSolver:
             status = MpcStatus.QP_FAILURE
         elif not math.isfinite(info[INFO_PROBE]):
             status = MpcStatus.NONFINITE
-        elif info[INFO_QP_VIOLATION] > settings.qp_violation_tol:
+        elif info[INFO_QP_VIOLATION] > self._violation_tol:
             status = MpcStatus.BOUND_VIOLATION
         elif not converged:
             status = MpcStatus.MAX_ITERATIONS
@@ -329,13 +339,11 @@ class MpcSolver:
             status = MpcStatus.OK
         if status is MpcStatus.OK or status is MpcStatus.MAX_ITERATIONS:
             self._current = target
-            max_slack = info[INFO_MAX_SLACK]
             w = out.w_new.copy()
-            n = self._n
             result = MpcResult(
                 w.item(2), status, iterations, solve_time, info[INFO_COST],
-                w[0::STAGE], w[1::STAGE], w[2:STAGE * n:STAGE], 0.0, settings.dt_s,
-                max_slack, info[INFO_QP_VIOLATION])
+                w[0::STAGE], w[1::STAGE], w[2:self._u_end:STAGE], 0.0, self._dt_s,
+                info[INFO_MAX_SLACK], info[INFO_QP_VIOLATION])
             self._good = result
             self._ticks_since_good = 0
             return result
@@ -377,20 +385,25 @@ class MpcSolver:
         """One SQP iteration from ``source`` (set 0 or 1, or COLD_SOURCE): the hard QP
         (unless the plan uses slacks), else the soft QP, else the soft QP with cold
         multipliers. Returns (status, set holding the result)."""
-        target = 0 if source == COLD_SOURCE else 1 - source
-        info = self._sets[target].info
         if self._try_hard:
+            target = 0 if source == COLD_SOURCE else 1 - source
             rc = self._run[hard][source][shift]()
+            info = self._sets[target].info
             if (rc == 0 and info[INFO_DUAL_RATIO] <= 1.0
                     and info[INFO_QP_VIOLATION] <= self._violation_tol):
                 return rc, target
+        return self._fallback(source, shift, soft)
+
+    def _fallback(self, source: int, shift: bool, soft: str) -> tuple[int, int]:
+        """The soft QP from ``source``, then with cold multipliers if that fails."""
+        target = 0 if source == COLD_SOURCE else 1 - source
         self.soft_solves += 1
         rc = self._run[soft][source][shift]()
         if rc != 0 and source != COLD_SOURCE:
             rc = self._retry_without_duals(source, shift, soft)
-            target, info = 0, self._sets[0].info
+            target = 0
         if rc == 0:
-            self._try_hard = info[INFO_MAX_SLACK] <= NO_SLACK
+            self._try_hard = self._sets[target].info[INFO_MAX_SLACK] <= NO_SLACK
         return rc, target
 
     def _retry_without_duals(self, source: int, shift: bool, name: str) -> int:
