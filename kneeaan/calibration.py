@@ -616,6 +616,52 @@ def _envelope_lowpass(trials: Sequence[LoggedTrial]) -> float:
     return values.pop()
 
 
+@dataclass(frozen=True)
+class HteFitData:
+    """The regression data of an HTE calibration, read back from its logs.
+
+    Attributes
+    ----------
+    trials : tuple of LoggedTrial
+        The selected trials (one per condition), in dataset order.
+    dataset : kneeaan.identification.HteDataset
+        Envelope (mV), reference human torque τhr (N·m), condition and trial index per tick.
+    rate_hz : float
+        Control rate of the logs, Hz.
+    envelope_lowpass_hz : float
+        Low-pass cut-off the logged envelopes were made with, Hz.
+    issues : tuple of dict
+        Missing, truncated or unusable trials.
+    """
+
+    trials: tuple[LoggedTrial, ...]
+    dataset: object
+    rate_hz: float
+    envelope_lowpass_hz: float
+    issues: tuple[dict, ...]
+
+
+def hte_fit_data(paths: Sequence[str | Path],
+                 settings: CalibrationSettings = CalibrationSettings()) -> HteFitData:
+    """Select the HTE trials of ``paths`` and build the regression data (τhr by phase)."""
+    trials, issues = read_trials(paths, "hte")
+    sel = select_hte_trials(trials, settings)
+    if not any(tr.condition == "R" for tr in sel.trials):
+        raise DataError("calibrate hte: no usable relaxed (R) trial, the baseline of "
+                        "tau_hr = tau_e,R - tau_e,C; " + "; ".join(i["message"] for i in
+                                                                  (*issues, *sel.issues)))
+    rates = {tr.rate_hz for tr in sel.trials}
+    if len(rates) != 1:
+        raise DataError(f"the HTE logs have different control rates {sorted(rates)} Hz")
+    dataset = build_hte_dataset(
+        [HteTrial(tr.condition, tr.phase, tr.torque(settings.torque_signal), tr.envelope,
+                  label=tr.label) for tr in sel.trials],
+        n_bins=settings.hte_phase_bins)
+    return HteFitData(trials=tuple(sel.trials), dataset=dataset, rate_hz=rates.pop(),
+                      envelope_lowpass_hz=_envelope_lowpass(sel.trials),
+                      issues=(*issues, *sel.issues))
+
+
 def analyse_hte(paths: Sequence[str | Path],
                 settings: CalibrationSettings = CalibrationSettings()):
     """Fit the HTE model from the logs of the HTE trials (no profile written).
@@ -628,27 +674,14 @@ def analyse_hte(paths: Sequence[str | Path],
     """
     from kneeaan.hte import fit_hte
 
-    trials, issues = read_trials(paths, "hte")
-    sel = select_hte_trials(trials, settings)
-    if not any(tr.condition == "R" for tr in sel.trials):
-        raise DataError("calibrate hte: no usable relaxed (R) trial, the baseline of "
-                        "tau_hr = tau_e,R - tau_e,C; " + "; ".join(i["message"] for i in
-                                                                  (*issues, *sel.issues)))
-    used_logs = _used_logs(sel.trials)
-    lowpass = _envelope_lowpass(sel.trials)
-    rates = {tr.rate_hz for tr in sel.trials}
-    if len(rates) != 1:
-        raise DataError(f"the HTE logs have different control rates {sorted(rates)} Hz")
-    rate = rates.pop()
-    dataset = build_hte_dataset(
-        [HteTrial(tr.condition, tr.phase, tr.torque(settings.torque_signal), tr.envelope,
-                  label=tr.label) for tr in sel.trials],
-        n_bins=settings.hte_phase_bins)
-    model = fit_hte(dataset.envelope, dataset.tau_ref, rate, max_lead_s=settings.hte_max_lead_s,
-                    cv_folds=settings.hte_cv_folds, trial_ids=dataset.trial_index)
+    data = hte_fit_data(paths, settings)
+    dataset = data.dataset
+    model = fit_hte(dataset.envelope, dataset.tau_ref, data.rate_hz,
+                    max_lead_s=settings.hte_max_lead_s, cv_folds=settings.hte_cv_folds,
+                    trial_ids=dataset.trial_index)
     per_condition = {}
     prediction = model.predict(dataset.envelope)
-    for i, tr in enumerate(sel.trials):
+    for i, tr in enumerate(data.trials):
         mask = dataset.trial_index == i
         per_condition[tr.condition] = {
             "label": tr.label, "log": tr.log, "duration_s": tr.duration_s,
@@ -660,11 +693,11 @@ def analyse_hte(paths: Sequence[str | Path],
     values = {"b0": model.b0, "a1": model.a1, "a2": model.a2, "lead_s": model.lead_s}
     fit = {"rmse_nm": model.rmse_nm, "nrmse": model.nrmse, "accuracy": model.accuracy,
            "cv_rmse_nm": model.cv_rmse_nm, "r2": model.r2, "tau_range_nm": model.tau_range_nm,
-           "n_samples": model.n_samples, "envelope_lowpass_hz": lowpass,
+           "n_samples": model.n_samples, "envelope_lowpass_hz": data.envelope_lowpass_hz,
            "conditions": per_condition}
-    result = StepResult(step="hte", values=values, fit=fit, issues=(*issues, *sel.issues),
-                        logs=used_logs)
-    return result, model, lowpass
+    result = StepResult(step="hte", values=values, fit=fit, issues=data.issues,
+                        logs=_used_logs(data.trials))
+    return result, model, data.envelope_lowpass_hz
 
 
 def _used_logs(trials: Sequence[LoggedTrial]) -> tuple[str, ...]:

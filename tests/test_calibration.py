@@ -298,3 +298,26 @@ def test_bad_input_exits_2_with_one_line(tmp_path):
         assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, args
         assert proc.stdout == ""
     assert not (tmp_path / "device").exists()
+
+
+def test_report_redraws_the_fits_from_the_calibration_logs(live):
+    """The report's calibration section re-analyses the logs the profiles name."""
+    from kneeaan.report.calibration import calibration_section
+    from kneeaan.storage import ProfileStore
+
+    home, _, _ = live
+    store = ProfileStore(home)
+    profile = store.load_subject("S1").model_dump(mode="json")
+    device = store.load_device().model_dump(mode="json")
+    section = calibration_section(profile, device)
+    assert [name for name, _, _ in section.figures] == ["fit-exo", "fit-limb", "fit-hte"]
+    assert section.notes == []
+    values = {(cal, q): v for cal, q, v, _ in section.rows}
+    assert values[("exoskeleton", "inertia")] == device["exo"]["params"]["inertia"]
+    assert values[("limb", "gravity_torque")] == profile["limb"]["gravity_torque"]
+    assert values[("HTE", "a1")] == profile["hte"]["a1"]
+    # without the logs the tables stay and each missing figure is explained
+    for cal in (profile["limb"], profile["hte"], device["exo"]):
+        cal["provenance"]["logs"] = ["/nonexistent.h5"]
+    section = calibration_section(profile, device)
+    assert section.figures == [] and len(section.notes) == 3

@@ -26,7 +26,10 @@ def report(
     if out is None:
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         out = app_state.home / "reports" / stamp
-    result = build_report(list(logs), out)
+    from kneeaan.storage import ProfileStore
+
+    device = ProfileStore(app_state.home).load_device(missing_ok=True)
+    result = build_report(list(logs), out, device_profile=device.model_dump(mode="json"))
     if json_out:
         emit_json({"html": result.html_path, "json": result.json_path,
                    "figures": list(result.png_paths), "numbers": result.numbers})

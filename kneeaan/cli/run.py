@@ -130,8 +130,12 @@ def _write_report(result) -> Path | None:
             and rec.status == "done" for log in rec.logs]
     if not result.manifest.complete or not logs:
         return None
+    from kneeaan.storage import ProfileStore
+
     out_dir = result.manifest_path.parent.parent / "reports" / result.manifest_path.stem
-    return build_report(logs, out_dir).html_path
+    device = ProfileStore(app_state.home).load_device(missing_ok=True)
+    return build_report(logs, out_dir,
+                        device_profile=device.model_dump(mode="json")).html_path
 
 
 def register(app: typer.Typer) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import html
 import io
 import json
 import math
@@ -13,6 +14,7 @@ import numpy as np
 from kneeaan import __version__
 from kneeaan.errors import DataError
 from kneeaan.report import figures as figs
+from kneeaan.report.calibration import calibration_section
 from kneeaan.report.html import figure, page, table
 from kneeaan.report.metrics import PHASES, session_metrics
 from kneeaan.storage import read_session_log
@@ -100,19 +102,8 @@ def _metrics_rows(entry: figs.ReportEntry) -> list[list]:
     return rows
 
 
-def _calibrations(profile: dict | None) -> dict[str, dict]:
-    if not isinstance(profile, dict):
-        return {}
-    out = {}
-    limb = profile.get("limb")
-    if isinstance(limb, dict) and "inertia" in limb:
-        history = [h.get("value", {}) for h in profile.get("history", [])
-                   if isinstance(h, dict) and h.get("kind") == "limb"]
-        out["limb"] = {"params": limb, "history": [h for h in history if "inertia" in h]}
-    return out
-
-
-def build_report(log_paths: list[Path], out_dir: Path) -> ReportResult:
+def build_report(log_paths: list[Path], out_dir: Path, *,
+                 device_profile: dict | None = None) -> ReportResult:
     """Write ``report.html``, one PNG per figure and ``report.json`` into ``out_dir``.
 
     Parameters
@@ -121,6 +112,8 @@ def build_report(log_paths: list[Path], out_dir: Path) -> ReportResult:
         Session logs (HDF5, DESIGN §9); several logs are compared side by side.
     out_dir : Path
         Output folder (created).
+    device_profile : dict, optional
+        The exoskeleton's device profile (plain data), for its identification fit.
 
     Raises
     ------
@@ -148,10 +141,8 @@ def build_report(log_paths: list[Path], out_dir: Path) -> ReportResult:
         if hte is not None:
             figures.append((f"hte-{i}", f"HTE against the simulator's true human torque, "
                             f"{e.label}.", hte))
-    ident = figs.identification_figure(_calibrations(loaded[0][1]["profile"]))
-    if ident is not None:
-        figures.append(("identification", "Identified limb parameters from the subject "
-                        "profile (grey: previous calibrations).", ident))
+    calibration = calibration_section(loaded[0][1]["profile"], device_profile)
+    figures.extend(calibration.figures)
 
     png_paths, fig_html = [], []
     for name, caption, fig in figures:
@@ -163,6 +154,7 @@ def build_report(log_paths: list[Path], out_dir: Path) -> ReportResult:
 
     numbers = {
         "kneeaan_version": __version__,
+        "calibration": {"rows": calibration.rows, "notes": calibration.notes},
         "logs": [
             {"label": e.label, **facts, "metrics": asdict(e.metrics)}
             for e, (_, facts) in zip(entries, loaded, strict=True)
@@ -187,6 +179,8 @@ def build_report(log_paths: list[Path], out_dir: Path) -> ReportResult:
         ("Metrics per phase", table(header, metric_rows)),
         ("Modes and timing", table(["log", "passive", "active-assist", "safety",
                                     "deadline misses", "lateness p99 (µs)"], occupancy_rows)),
+        ("Calibration", table(["calibration", "quantity", "value", "unit"], calibration.rows)
+         + "".join(f'<p class="note">{html.escape(n)}</p>' for n in calibration.notes)),
         ("Safety events", table(["log", "t (s)", "kind", "message"], event_rows)
          if event_rows else "<p>No safety events.</p>"),
         ("Figures", "\n".join(fig_html)),

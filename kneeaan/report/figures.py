@@ -178,34 +178,3 @@ def hte_figure(entry: ReportEntry) -> Figure | None:
     ax2.grid(alpha=0.3)
     ax1.set_title(f"Human torque estimate — {entry.label}")
     return fig
-
-
-def identification_figure(calibrations: dict[str, dict]) -> Figure | None:
-    """Identified parameters (J, B, τg) of each calibration, previous ones alongside.
-
-    ``calibrations`` maps a name (``"exo"``, ``"limb"``) to a dict with ``params`` (current,
-    a dict of inertia/damping/gravity_torque) and optionally ``history`` (list of such
-    dicts, oldest first) and ``rmse_nm``.
-    """
-    calibrations = {k: v for k, v in calibrations.items() if v and v.get("params")}
-    if not calibrations:
-        return None
-    names = ("inertia", "damping", "gravity_torque")
-    units = ("kg·m²", "N·m·s/rad", "N·m")
-    fig = Figure(figsize=(9.0, 3.2), layout="constrained")
-    axes = fig.subplots(1, 3)
-    for ax, name, unit in zip(axes, names, units, strict=True):
-        labels, values, colours = [], [], []
-        for kind, cal in calibrations.items():
-            for h, old in enumerate(cal.get("history", [])):
-                labels.append(f"{kind} (prev {h + 1})")
-                values.append(old.get(name, np.nan))
-                colours.append("0.7")
-            labels.append(kind)
-            values.append(cal["params"][name])
-            colours.append("C0")
-        ax.bar(range(len(values)), values, color=colours)
-        ax.set_xticks(range(len(values)), labels, rotation=30, ha="right", fontsize=8)
-        ax.set_title(f"{name} ({unit})", fontsize=9)
-        ax.grid(axis="y", alpha=0.3)
-    return fig
