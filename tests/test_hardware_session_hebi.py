@@ -261,3 +261,17 @@ def test_absent_actuator_exits_2_with_one_line_and_no_log(home):
     assert len(lines) == 1 and "Traceback" not in proc.stderr
     assert "family='kneeaan-absent' name='knee' not found" in lines[0]
     assert proc.stdout == "" and not list(home.rglob("*.h5"))
+
+
+def test_zero_calibration_stores_the_joint_and_the_actuator():
+    from kneeaan.cli.devices import device_after_zero
+    from kneeaan.hardware.hebi import JointCalibration
+
+    result = JointCalibration(zero_offset_rad=2.1, direction=-1, travel_rad=0.85,
+                              calibrated_at="2026-02-01T10:00:00+00:00")
+    kept = HebiActuatorProfile(family="Knee", name="X8-9", command_lifetime_s=0.02)
+    device = device_after_zero(DeviceProfile(hebi=kept), result, "Knee", "X8-9")
+    assert device.hebi == kept  # same actuator: its settings stay
+    assert JointCalibration(**device.joint_calibration()) == result
+    other = device_after_zero(device, result, "Knee", "spare")
+    assert other.hebi == HebiActuatorProfile(family="Knee", name="spare")  # defaults again
