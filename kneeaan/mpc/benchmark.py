@@ -3,10 +3,12 @@
 A plant made from ``kneeaan.model.rk4_step`` (4 RK4 substeps per 2 ms tick) with the
 device's velocity estimate (differentiation + first-order 5 Hz low-pass, DESIGN §1.6) runs
 the paper's sinusoid under the MPC; the time of every ``MpcSolver.step`` call is measured
-around the Python call. By default the garbage collector is off during the timed loop, as
-in the controller process (DESIGN §4: no garbage collection in steady state). At evenly
-spaced ticks the same instance is solved to convergence with IPOPT: the relative
-sub-optimality of the MPC's plan and IPOPT's own solve time.
+around the Python call. The first solution is converged before the loop (DESIGN §5), so
+every timed tick is warm-started; by default the garbage collector is off during the loop,
+as in the controller process (DESIGN §4: no garbage collection in steady state). At evenly
+spaced ticks the instance and the MPC's plan are recorded; after the loop (so that IPOPT
+does not disturb the timed ticks' caches) each is solved to convergence with IPOPT: the
+relative sub-optimality of the MPC's plan and IPOPT's own solve time.
 """
 
 from __future__ import annotations
@@ -121,10 +123,12 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
     thetas = np.empty(ticks)
     theta_dots = np.empty(ticks)
     taus = np.empty(ticks)
-    subopt, ipopt_us = [], []
+    compared = []  # (instance, plan) at the comparison ticks
     failures = 0
     perf = time.perf_counter_ns
     gc_was_enabled = gc.isenabled()
+    solver.step(theta_meas, theta_dot_meas, reference.theta(offsets), tau_h, mode_weight,
+                shift=False)  # converged before the loop starts
     if disable_gc:
         gc.collect()
         gc.disable()
@@ -141,13 +145,8 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
             else:
                 tau_e = result.tau_e
             if i >= 50 and (i - 50) % compare_every == 0:
-                ref = reference_solver.solve(theta_meas, theta_dot_meas, theta_ref, tau_h,
-                                             mode_weight)
-                mine = reference_solver.objective_of_plan(result.u_plan, theta_meas,
-                                                          theta_dot_meas, theta_ref, tau_h,
-                                                          mode_weight)
-                subopt.append((mine - ref.objective) / max(abs(ref.objective), 1e-12))
-                ipopt_us.append(ref.solve_time_s * 1e6)
+                compared.append(((theta_meas, theta_dot_meas, theta_ref, tau_h, mode_weight),
+                                 result.u_plan))
             errors[i] = x[0] - theta_ref[0]
             thetas[i], theta_dots[i], taus[i] = x[0], x[1], tau_e
             x = rk4_step(x, tau_e, 0.0, params, tick, 4)
@@ -158,6 +157,12 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
     finally:
         if gc_was_enabled:
             gc.enable()
+    subopt, ipopt_us = [], []
+    for instance, u_plan in compared:
+        ref = reference_solver.solve(*instance)
+        mine = reference_solver.objective_of_plan(u_plan, *instance)
+        subopt.append((mine - ref.objective) / max(abs(ref.objective), 1e-12))
+        ipopt_us.append(ref.solve_time_s * 1e6)
     return ClosedLoopBenchmark(
         n, ticks, solve_us, float(np.sqrt(np.mean(errors**2))), float(np.max(np.abs(taus))),
         (float(thetas.min()), float(thetas.max())),

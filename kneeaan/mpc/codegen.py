@@ -1,4 +1,7 @@
-"""Generate C for the SQP step, compile it with the system C compiler, cache the library.
+"""Generate C for the SQP steps, compile it with the system C compiler, cache the libraries.
+
+Each library is one generated C file holding several casadi Functions; missing libraries
+are compiled concurrently (one compiler process each).
 
 The cache key hashes the generated C source (which is the problem's structure), the
 structure's description, the casadi version, the compiler's identity and flags and, for

@@ -42,23 +42,19 @@ OUTPUT_NAMES = ("w_new", "lam_w_new", "lam_g_new", "w_shift", "lam_w_shift", "la
 INPUT_NAMES = ("w", "lam_w", "lam_g", "p")
 
 
-def qp_options(tolerances: dict, max_iter: int) -> dict:
-    """qrqp options: quiet, DESIGN §5 tolerances, errors reported by the return code."""
+def qp_options(settings, max_iter: int) -> dict:
+    """qrqp options: quiet, DESIGN §5 tolerances, at most ``max_iter`` active-set changes,
+    errors (infeasible, iteration limit, no search direction) reported by the return code."""
     return {
         "print_iter": False,
         "print_header": False,
         "print_info": False,
         "print_time": False,
-        "dual_inf_tol": tolerances["dual_inf_tol"],
-        "constr_viol_tol": tolerances["constr_viol_tol"],
+        "dual_inf_tol": settings.qp_dual_inf_tol,
+        "constr_viol_tol": settings.qp_constr_viol_tol,
         "max_iter": max_iter,
         "error_on_fail": True,
     }
-
-
-def _tolerances(settings) -> dict:
-    return {"dual_inf_tol": settings.qp_dual_inf_tol,
-            "constr_viol_tol": settings.qp_constr_viol_tol}
 
 
 def _shift(v: ca.MX, stage: int, n_tail: int, fraction: ca.MX) -> ca.MX:
@@ -83,8 +79,6 @@ class _Indices:
 
     def __init__(self, n: int) -> None:
         self.n = n
-        self.n_w = STAGE * n + 2
-        self.n_g = G_STAGE * n
         # hard variables: [θ_k, θ̇_k, u_k] per stage, then θ_N, θ̇_N (the soft w without s)
         self.reduced = np.array([STAGE * k + j for k in range(n) for j in range(3)]
                                 + [STAGE * n, STAGE * n + 1])
@@ -141,7 +135,7 @@ def build_soft_step(ocp: Ocp, settings, name: str, *, max_iter: int) -> ca.Funct
         [hess, grad, ocp.g, jac_g, ocp.lbw, ocp.ubw, ocp.lbg, ocp.ubg],
     )
     qp = ca.conic("qp_soft", "qrqp", {"h": hess.sparsity(), "a": jac_g.sparsity()},
-                  qp_options(_tolerances(settings), max_iter))
+                  qp_options(settings, max_iter))
     n = ocp.structure.intervals
     idx = _Indices(n)
     w_in, lam_w_in, lam_g_in, p_in = _symbols(ocp)
@@ -197,7 +191,7 @@ def build_hard_step(ocp: Ocp, settings, name: str, *, max_iter: int) -> ca.Funct
         [hess, grad, g_dyn, jac_g, ca.vertcat(*lbx), ca.vertcat(*ubx)],
     )
     qp = ca.conic("qp_hard", "qrqp", {"h": hess.sparsity(), "a": jac_g.sparsity()},
-                  qp_options(_tolerances(settings), max_iter))
+                  qp_options(settings, max_iter))
 
     w_in, lam_w_in, lam_g_in, p_in = _symbols(ocp)
     h_k, grad_k, g_k, jac_k, lbw, ubw = linearise(w_in, p_in)
