@@ -22,6 +22,9 @@ from kneeaan.trajectory import SinusoidReference
 #: Channel labels, in kneeaan's order: extensor then flexor.
 CHANNEL_LABELS = ("vastus_medialis", "biceps_femoris")
 
+#: How long the outlet stays open, silent, after the last chunk, s.
+_LINGER_S = 0.25
+
 _PD_GAIN_NM_PER_RAD = 60.0
 _PD_DAMPING_NM_S_PER_RAD = 4.0
 
@@ -135,7 +138,9 @@ def publish_simulated_emg(
     name : str
         LSL stream name (type ``EMG``, source id ``kneeaan-sim-<subject>-<seed>``).
     duration_s : float, optional
-        Stop after this much stream time, s; None = until ``should_stop`` or Ctrl-C.
+        Stop after this much stream time, s; None = until ``should_stop`` or Ctrl-C. The
+        outlet then stays open, silent, for 0.25 s so that the last chunks reach the
+        consumers (they see the stream stop at the last sample).
     seed : int
         Simulator seed.
     chunk_samples : int
@@ -189,4 +194,7 @@ def publish_simulated_emg(
             on_chunk(sent, t_last)
         if should_stop is not None and should_stop():
             break
+    # The stream has stopped; keep the outlet open a moment so that the last chunks still
+    # in liblsl's send buffers reach the consumers (destroying it drops them).
+    time.sleep(_LINGER_S)
     return sent
