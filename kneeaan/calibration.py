@@ -745,6 +745,9 @@ class CalibrationRun:
     session_runner : callable or None
         Runs one session, with :func:`kneeaan.session.run_session`'s signature (None: that
         function; the virtual study passes :func:`kneeaan.inprocess.run_session_in_process`).
+    devices : kneeaan.session.DeviceSelection or None
+        HEBI actuator / LSL stream overriding the device profile's ``[hebi]`` and
+        ``[emg_stream]`` (None: the profile's).
     """
 
     home: Path
@@ -759,6 +762,7 @@ class CalibrationRun:
     loop: Any = None
     handle_signals: bool = True
     session_runner: Callable | None = None
+    devices: Any = None
     _sessions: int = 0
 
     def __post_init__(self) -> None:
@@ -779,14 +783,16 @@ class CalibrationRun:
             subject_id: str, profile=None, virtual_subject=None) -> Path:
         """Run ``plan`` as one session; return its log (kept even if the session faulted)."""
         from kneeaan.control.realtime import BackendSpec, LoopSettings
-        from kneeaan.session import run_session
+        from kneeaan.session import DeviceSelection, backend_options, run_session
 
         seed = self.seed + self._sessions
         self._sessions += 1
         virtual = None if virtual_subject is None else virtual_subject.model_dump(mode="json")
+        options = backend_options(self.backend, self.emg, self.store.load_device(missing_ok=True),
+                                  law_config, self.devices or DeviceSelection())
         backend = BackendSpec(kind=self.backend, emg=self.emg,
                               condition=plan.segments[0].condition, seed=seed,
-                              virtual_subject=virtual)
+                              virtual_subject=virtual, options=options)
         paced = (self.backend != "sim") if self.paced is None else self.paced
         loop = (self.loop or LoopSettings()).model_copy(
             update={"paced": paced, "rate_hz": law_config.rate_hz})

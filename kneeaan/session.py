@@ -391,7 +391,8 @@ def backend_options(backend: str, emg: str, device, law_config,
             raise ConfigError(
                 "--backend hebi needs the actuator's HEBI family and name: set family and "
                 "name in the [hebi] table of the device profile (`kneeaan devices zero "
-                "--family F --name N` stores them) or pass --hebi-family and --hebi-name")
+                "--family F --name N` stores them) or, for one session, pass --hebi-family "
+                "and --hebi-name")
         options["hebi"] = hebi
         options["joint"] = device.joint_calibration()
     if emg == "lsl":

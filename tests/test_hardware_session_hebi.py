@@ -275,3 +275,16 @@ def test_zero_calibration_stores_the_joint_and_the_actuator():
     assert JointCalibration(**device.joint_calibration()) == result
     other = device_after_zero(device, result, "Knee", "spare")
     assert other.hebi == HebiActuatorProfile(family="Knee", name="spare")  # defaults again
+
+
+def test_calibration_on_hebi_uses_the_profiles_actuator(home):
+    """``kneeaan calibrate exo --backend hebi`` looks up the profile's actuator: absent here,
+    so exit 2 naming it, with no trial logged."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "kneeaan", "--home", str(home), "calibrate", "exo",
+         "--backend", "hebi", "--yes", "--json"],
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stdout == "" and "Traceback" not in proc.stderr
+    assert "family='kneeaan-test' name='knee' not found" in proc.stderr.strip().splitlines()[-1]
+    assert not list(home.rglob("*.h5"))
