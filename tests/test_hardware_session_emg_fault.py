@@ -109,3 +109,29 @@ def test_simulated_dropout_in_a_two_trial_session(pd_config, tmp_path, answer):
         assert "interrupted=1" in message
         assert t_end == pytest.approx(t_fault + 0.2, abs=0.003)  # the safe-stop ramp
         assert log.control["tau_e"][-1] == 0.0
+
+
+def test_a_fault_stop_crossing_the_end_of_the_plan_is_not_a_completed_session(pd_config,
+                                                                              tmp_path):
+    """The EMG fault's safe stop starts 50 ms before the plan's end and ramps past it: the
+    session ended on the fault, not at the end of its plan."""
+    from kneeaan.control.plan import SessionPlan
+    from kneeaan.control.realtime import BackendSpec, LoopSettings, SimFault
+    from kneeaan.hardware.sim import load_virtual_subject
+    from kneeaan.inprocess import run_session_in_process
+    from kneeaan.storage import read_session_log
+
+    backend = BackendSpec(virtual_subject=load_virtual_subject("paper-S1").model_dump(
+        mode="json"), faults=(SimFault(kind="emg-dropout", at_s=0.9),))
+    attrs = {"subject_id": "S1", "mode": "pd", "condition": "R", "backend": "sim"}
+    result = run_session_in_process(SessionPlan.single("R", 1.0), law_config=pd_config("stop"),
+                                    log_path=tmp_path / "s.h5", attrs=attrs, backend=backend,
+                                    loop=LoopSettings(paced=False))
+    log = read_session_log(result.log_path)
+    t_fault = next(t for t, k, _ in log.events if k == "emg-fault")
+    assert 0.9 < t_fault < 1.0 and log.control["t"][-1] > 1.05
+    assert not result.completed
+    assert result.end_reason == "safe stop by the safety supervisor"
+    assert "stop-requested" not in [k for _, k, _ in log.events]
+    trial_end = [(t, m) for t, k, m in log.events if k == "trial-end"]
+    assert len(trial_end) == 1 and "interrupted=1" in trial_end[0][1]

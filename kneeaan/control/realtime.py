@@ -502,6 +502,10 @@ class RealtimeLoop:
                     stop_tick = tick
                 emg = emg_source.read()
                 tau_e = law.tick(feedback, emg, record)
+                if stop_tick < 0 and law.stopping:
+                    # the law's own safe stop (a fault): no later boundary may relabel it
+                    stop_tick = tick
+                    self.stop_reason = "safe stop by the safety supervisor"
                 actuator.command_torque(tau_e)
                 backend.show_reference(float(record["theta_ref"]),
                                        float(record["theta_dot_ref"]))
