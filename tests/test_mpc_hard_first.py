@@ -8,7 +8,13 @@ import pytest
 from kneeaan.model import KneeParams
 from kneeaan.mpc import MpcSettings, MpcSolver, MpcStatus, ReferenceSolver, codegen
 from kneeaan.mpc.ocp import OcpStructure, build_ocp, constants_vector, initial_guess, param_layout
-from kneeaan.mpc.sqp import INFO_DUAL_RATIO, INFO_MAX_SLACK, build_hard_step, build_soft_step
+from kneeaan.mpc.sqp import (
+    INFO_DUAL_RATIO,
+    INFO_MAX_SLACK,
+    OUTPUT_INFO,
+    build_hard_step,
+    build_soft_step,
+)
 from kneeaan.trajectory import SinusoidReference
 
 S1 = KneeParams(0.0377, 0.0207, 1.7536) + KneeParams(0.4315, 0.1676, 14.256)
@@ -65,10 +71,10 @@ def test_hard_qp_step_is_the_soft_qp_step_whenever_accepted():
             hard_out = [np.asarray(v).ravel() for v in hard(w, lam_w, lam_g, p)]
         except RuntimeError:
             rejected += 1  # infeasible without slacks
-            if soft_out[6][INFO_MAX_SLACK] <= 1e-9:
+            if soft_out[OUTPUT_INFO][INFO_MAX_SLACK] <= 1e-9:
                 failed_soft.append(theta)
             continue
-        if hard_out[6][INFO_DUAL_RATIO] > 1.0:
+        if hard_out[OUTPUT_INFO][INFO_DUAL_RATIO] > 1.0:
             rejected += 1
             continue
         accepted += 1

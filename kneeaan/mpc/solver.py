@@ -115,14 +115,12 @@ class _Buffers(NamedTuple):
     lam_w_new: np.ndarray
     lam_g_new: np.ndarray
     w_shift: np.ndarray
-    lam_w_shift: np.ndarray
-    lam_g_shift: np.ndarray
     info: np.ndarray
 
 
 def _new_buffers(structure: OcpStructure) -> _Buffers:
     n_w, n_g = structure.n_w, structure.n_g
-    return _Buffers(*(np.zeros(n) for n in (n_w, n_w, n_g, n_w, n_w, n_g, N_INFO)))
+    return _Buffers(*(np.zeros(n) for n in (n_w, n_w, n_g, n_w, N_INFO)))
 
 
 class _CompiledEngine:
@@ -206,7 +204,8 @@ class MpcSolver:
             for j in (0, 1):
                 src = self._sets[j]
                 same = (src.w_new, src.lam_w_new, src.lam_g_new, self._p)
-                shifted = (src.w_shift, src.lam_w_shift, src.lam_g_shift, self._p)
+                # the next tick: primal shifted, multipliers as they are (kneeaan.mpc.sqp)
+                shifted = (src.w_shift, src.lam_w_new, src.lam_g_new, self._p)
                 handles.append((engine.prepare(name, same, self._sets[1 - j]),
                                 engine.prepare(name, shifted, self._sets[1 - j])))
             from_cold = engine.prepare(name, cold_in, self._sets[0])

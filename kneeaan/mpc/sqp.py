@@ -1,13 +1,19 @@
 """One Gauss–Newton SQP iteration of the OCP as a casadi Function (DESIGN §5), in two forms.
 
 Both have the signature ``(w, lam_w, lam_g, p) -> (w_new, lam_w_new, lam_g_new, w_shift,
-lam_w_shift, lam_g_shift, info)`` on the decision vector and multipliers of the soft-bounded
-NLP of ``kneeaan.mpc.ocp``: linearise at ``w`` (exact constraint Jacobian, full symmetric
+info)`` on the decision vector and multipliers of the soft-bounded NLP of
+``kneeaan.mpc.ocp``: linearise at ``w`` (exact constraint Jacobian, full symmetric
 Gauss–Newton Hessian), solve a QP in the step with ``qrqp`` warm-started from the given
 multipliers, take the full step. One call is a real-time iteration; repeated calls on the
-unshifted outputs converge to the NLP's solution. The outputs also carry the solution
-shifted forward by one control period (the warm start of the next tick) and diagnostics,
-so a tick is one call of generated C.
+outputs converge to the NLP's solution. The outputs also carry the primal solution shifted
+forward by one control period (the next tick's linearisation point) and diagnostics, so a
+tick is one call of generated C. The next tick's multipliers are this tick's, unshifted:
+for an active-set QP they are the guess of the active set, and a shifted (interpolated)
+multiplier is non-zero where either neighbouring stage's bound was active — a union of two
+active sets, over-determined wherever a bound is active at the horizon's end (the last stage
+is repeated) or θ and θ̇ bounds meet; qrqp then starts from a singular KKT system and, on
+the resisting-human ticks of docs/mpc.md, "converged" with bound residuals of 1e-2 or
+cycled.
 
 - ``build_soft_step``: the QP of the NLP itself, with the state-bound slacks and their rows
   (``5N + 2`` variables, ``6N`` rows: a KKT system of ``11N + 2``).
@@ -37,8 +43,9 @@ from kneeaan.mpc.ocp import CONSTANTS, G_STAGE, STAGE, Ocp, param_layout
 
 INFO_COST, INFO_QP_VIOLATION, INFO_MAX_SLACK, INFO_STEP, INFO_PROBE, INFO_DUAL_RATIO = range(6)
 N_INFO = 6
-OUTPUT_NAMES = ("w_new", "lam_w_new", "lam_g_new", "w_shift", "lam_w_shift", "lam_g_shift",
-                "info")
+OUTPUT_NAMES = ("w_new", "lam_w_new", "lam_g_new", "w_shift", "info")
+#: Position of ``info`` among the outputs.
+OUTPUT_INFO = OUTPUT_NAMES.index("info")
 INPUT_NAMES = ("w", "lam_w", "lam_g", "p")
 
 
@@ -110,12 +117,7 @@ def _outputs(ocp: Ocp, w_in, p_in, w_new, lam_w_new, lam_g_new, step, qp_violati
         dual_ratio,
     )
     fraction = _constant(p_in, n, "shift_fraction")
-    return [
-        w_new, lam_w_new, lam_g_new,
-        _shift(w_new, STAGE, 2, fraction), _shift(lam_w_new, STAGE, 2, fraction),
-        _shift(lam_g_new, G_STAGE, 0, fraction),
-        info,
-    ]
+    return [w_new, lam_w_new, lam_g_new, _shift(w_new, STAGE, 2, fraction), info]
 
 
 def _symbols(ocp: Ocp):
