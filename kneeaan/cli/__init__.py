@@ -8,7 +8,6 @@ from __future__ import annotations
 import importlib
 import sys
 
-import click
 import typer
 
 from kneeaan.cli.common import app_state
@@ -57,13 +56,13 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``kneeaan`` console script."""
     try:
         app(args=argv, standalone_mode=False, prog_name="kneeaan")
-    except (click.exceptions.Abort, typer.Abort):
+    except typer.Abort:
         print("kneeaan: aborted", file=sys.stderr)
         sys.exit(130)
-    except (click.exceptions.Exit, typer.Exit) as exc:
+    except typer.Exit as exc:
         sys.exit(exc.exit_code)
-    except (click.ClickException, typer.TyperException) as exc:
-        # typer >= 0.16 vendors click: its usage errors are not click's classes
+    except typer.TyperException as exc:
+        # typer vendors its own click: usage errors derive from typer.TyperException
         text = exc.format_message() if hasattr(exc, "format_message") else str(exc)
         print(f"kneeaan: error: {text}", file=sys.stderr)
         sys.exit(2)
