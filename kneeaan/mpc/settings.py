@@ -61,7 +61,11 @@ class MpcSettings(FrozenModel):
     )
     qp_solver: Literal["qrqp"] = "qrqp"
     qp_dual_inf_tol: float = Field(1e-6, gt=0, description="qrqp dual_inf_tol")
-    qp_constr_viol_tol: float = Field(1e-8, gt=0, description="qrqp constr_viol_tol")
+    qp_constr_viol_tol: float = Field(
+        1e-12, gt=0, description="qrqp constr_viol_tol; its ratio to qp_dual_inf_tol is how "
+        "much dual infeasibility qrqp's line search may trade for primal feasibility: at "
+        "1e-8 (ratio 100) steps onto a state bound with m → 0 were cut short and qrqp "
+        "'converged' 1e-4–1e-3 outside the bound (docs/mpc.md)")
     qp_max_iter: int = Field(
         1000, ge=1, description="qrqp iteration limit of cold solves (after build/reset: "
         "they need hundreds)")
