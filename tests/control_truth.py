@@ -19,11 +19,9 @@ from kneeaan.report.metrics import session_metrics
 SUBJECT = load_virtual_subject("paper-S1")
 SIM = SimulatorSettings()
 
-#: The MPC's QP leaves bound residuals up to ~0.02 while m → 0 with a human pushing the leg
-#: into a state bound (ER/FR); with the default acceptance of 1e-6 those solves count as
-#: failures and long runs end in fallback-exhausted safe stops. The tests of the law accept
-#: them (the supervisor still clamps τe); see the report of the control issue.
-MPC_FOR_TESTS = {"qp_violation_tol": 0.05}
+#: MPC settings the control tests override: none, the law runs with the default MPC (its
+#: acceptance of QP residuals included; docs/mpc.md, "Resisting human").
+MPC_FOR_TESTS: dict = {}
 
 
 def truth_hte() -> HteModel:

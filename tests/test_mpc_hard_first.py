@@ -148,3 +148,60 @@ def test_tick_qp_iteration_cap_fails_visibly_with_the_last_plan(monkeypatch):
     assert bad.status is MpcStatus.QP_FAILURE and not bad.ok and math.isnan(bad.tau_e)
     np.testing.assert_array_equal(bad.u_plan, good.u_plan)
     assert bad.planned_torque(bad.plan_age_s) == good.u_plan[0]
+
+
+@pytest.fixture(scope="module")
+def capped_interpreted():
+    """An interpreted solver whose tick QPs may make one active-set change: a far-away
+    instance fails genuinely (qrqp's iteration limit), a nearby one does not."""
+    capped = RTI.model_copy(update={"qp_max_iter_tick": 1})
+    mp = pytest.MonkeyPatch()
+    mp.setattr(codegen, "find_compiler", lambda: None)
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        solver = MpcSolver.build(capped, S1)
+    mp.undo()
+    return solver
+
+
+NEAR = (0.7, 0.0, np.full(N + 1, 0.7), np.zeros(N), np.ones(N))
+FAR = (0.1, -1.5, np.full(N + 1, 1.3), np.full(N, -20.0), np.ones(N))
+
+
+@pytest.mark.parametrize("extra_ticks", [0, 1])  # the good solution in either buffer set
+def test_a_failed_tick_leaves_the_last_good_solution_as_warm_start(capped_interpreted,
+                                                                   extra_ticks):
+    """After a failed tick (soft QP and its retry with cold multipliers failing too) the
+    next tick warm-starts from the last good solution, intact: on the converged instance
+    it is the same solution again, in one warm iteration (no cold solve)."""
+    solver = capped_interpreted
+    solver.reset()
+    good = solver.step(*NEAR)  # cold, converged
+    for _ in range(extra_ticks):
+        good = solver.step(*NEAR, shift=False)
+    assert good.ok
+    bad = solver.step(*FAR)
+    assert bad.status is MpcStatus.QP_FAILURE
+    again = solver.step(*NEAR, shift=False)
+    assert again.status is MpcStatus.OK and again.iterations == 1
+    np.testing.assert_allclose(again.u_plan, good.u_plan, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(again.predicted_theta, good.predicted_theta, rtol=0, atol=1e-9)
+
+
+def test_a_warm_start_that_keeps_failing_is_left_for_a_cold_solve(capped_interpreted):
+    """``cold_restart_after`` failed ticks in a row, then the next step is converged from a
+    cold start (the iteration limit of cold solves applies) and succeeds; the failed ticks
+    report the last good plan at its age."""
+    solver = capped_interpreted
+    solver.reset()
+    good = solver.step(*NEAR)
+    limit = solver.settings.cold_restart_after
+    failed = [solver.step(*FAR) for _ in range(limit)]
+    assert all(r.status is MpcStatus.QP_FAILURE for r in failed)
+    assert [r.plan_age_s for r in failed] == pytest.approx(
+        [(i + 1) * RTI.tick_s for i in range(limit)])
+    assert all(np.array_equal(r.u_plan, good.u_plan) for r in failed)
+    restarted = solver.step(*FAR)
+    assert restarted.status is MpcStatus.OK and restarted.iterations > 1
+    check = solver.step(*FAR, shift=False)  # warm again, on the converged solution
+    assert check.status is MpcStatus.OK and check.iterations == 1
+    np.testing.assert_allclose(check.u_plan, restarted.u_plan, rtol=0, atol=1e-8)

@@ -44,7 +44,7 @@ from kneeaan.fla import ModeDetector
 from kneeaan.hardware.base import EmgChunk, JointFeedback
 from kneeaan.hte import HorizonPredictor, HorizonSettings, HteModel
 from kneeaan.model import KneeParams
-from kneeaan.mpc import MpcSettings, MpcSolver, MpcStatus
+from kneeaan.mpc import MpcSettings, MpcSolver
 from kneeaan.trajectory import HaltingReference, HaltingSettings, SinusoidReference
 
 FAULT_KINDS = ("solver-failure", "overrun")
@@ -534,10 +534,9 @@ class ControlLaw:
                 self._plan_t = t
                 self._have_plan = True
             else:
-                if result.status is MpcStatus.QP_FAILURE or result.status is MpcStatus.NONFINITE:
-                    # a failed QP can leave a warm start it cannot leave: the next step is
-                    # converged from a cold start
-                    self._solver.reset()
+                # the shifted previous plan; no solver reset: a failed step leaves the
+                # solver's last good solution as the next tick's warm start, and a cold
+                # solve would cost milliseconds inside the tick (docs/mpc.md)
                 k = int((t - self._plan_t) / self._interval_s) if self._have_plan else 0
                 tau_law = float(self._plan[k if k < self._n else self._n - 1])
         else:

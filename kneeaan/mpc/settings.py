@@ -72,6 +72,11 @@ class MpcSettings(FrozenModel):
     qp_max_iter_tick: int = Field(
         50, ge=1, description="qrqp iteration limit of the warm-started QPs of a tick: bounds "
         "a tick's worst case (a cycling QP fails fast and the caller falls back)")
+    cold_restart_after: int = Field(
+        3, ge=1, description="consecutive failed steps after which the next step is converged "
+        "from a cold start (first_solve_iterations, qp_max_iter) instead of warm-started from "
+        "the last good solution: a warm start that keeps failing (a QP needing more than "
+        "qp_max_iter_tick active-set changes) is left, a single failure costs no cold solve")
     qp_violation_tol: float = Field(
         1e-6, gt=0, description="largest QP bound/constraint residual accepted after a solve"
     )

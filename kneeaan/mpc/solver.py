@@ -197,7 +197,8 @@ class MpcSolver:
         self._sets = (_new_buffers(self.structure), _new_buffers(self.structure))
         cold_in = (self._cold.w_new, self._cold.lam_w_new, self._cold.lam_g_new, self._p)
         # _run[name][source][shift]: evaluate ``name`` on source set 0 or 1 (into the other
-        # set) or on the cold buffers (COLD_SOURCE, into set 0), shifted or not
+        # set), shifted or not; _run[name][COLD_SOURCE][target]: on the cold buffers, into
+        # set ``target`` (so that a retry never overwrites the last good solution)
         self._run = {}
         for name in (HARD, SOFT, HARD_COLD, SOFT_COLD):
             handles = []
@@ -208,12 +209,12 @@ class MpcSolver:
                 shifted = (src.w_shift, src.lam_w_new, src.lam_g_new, self._p)
                 handles.append((engine.prepare(name, same, self._sets[1 - j]),
                                 engine.prepare(name, shifted, self._sets[1 - j])))
-            from_cold = engine.prepare(name, cold_in, self._sets[0])
-            handles.append((from_cold, from_cold))
+            handles.append(tuple(engine.prepare(name, cold_in, self._sets[t]) for t in (0, 1)))
             self._run[name] = handles
         self._hard = self._run[HARD]
         self._rti = settings.max_iterations == 1
         self._violation_tol = settings.qp_violation_tol
+        self._cold_restart_after = settings.cold_restart_after
         self._dt_s = settings.dt_s
         self._u_end = STAGE * n
         self._empty = np.zeros(0)
@@ -306,7 +307,10 @@ class MpcSolver:
         self._p_mode_weight[:] = mode_weight
         t0 = perf_counter()
         source = self._current
-        if source is None:
+        if source is None or self._ticks_since_good >= self._cold_restart_after:
+            # after build/reset, or a warm start that failed cold_restart_after times in a
+            # row; the cold solve overwrites set 0: until it succeeds there is no warm start
+            self._current = None
             rc, target, iterations, converged = self._cold_solve(theta, theta_dot)
         elif self._rti:
             # the hot path, inlined: the hard QP, kept when it is the exact-penalty QP's
@@ -351,6 +355,7 @@ class MpcSolver:
     def _cold_solve(self, theta: float, theta_dot: float) -> tuple[int, int, int, bool]:
         """Converge from the cold guess (``first_solve_iterations``, ``qp_max_iter``)."""
         settings = self.settings
+        self._try_hard = True
         self._cold.w_new[:] = initial_guess(self.structure, theta, theta_dot, self.params,
                                             settings)
         self._cold.lam_w_new.fill(0.0)
@@ -400,7 +405,6 @@ class MpcSolver:
         rc = self._run[soft][source][shift]()
         if rc != 0 and source != COLD_SOURCE:
             rc = self._retry_without_duals(source, shift, soft)
-            target = 0
         if rc == 0:
             self._try_hard = self._sets[target].info[INFO_MAX_SLACK] <= NO_SLACK
         return rc, target
@@ -410,13 +414,14 @@ class MpcSolver:
 
         qrqp can cycle on a degenerate warm-started active set (an exact-penalty corner:
         a state bound, its slack and a torque bound active together); a cold dual start
-        usually resolves it. The result lands in set 0.
+        usually resolves it. The result lands in the other set than ``source``, which keeps
+        the last good solution (and the next tick's warm start) intact when this fails too.
         """
         src = self._sets[source]
         self._cold.w_new[:] = src.w_shift if shift else src.w_new
         self._cold.lam_w_new.fill(0.0)
         self._cold.lam_g_new.fill(0.0)
-        return self._run[name][COLD_SOURCE][False]()
+        return self._run[name][COLD_SOURCE][1 - source]()
 
     def _failed(self, status: MpcStatus, iterations: int, solve_time: float,
                 info: list[float]) -> MpcResult:
