@@ -4,8 +4,10 @@
 (one library), compiles and caches it (``kneeaan.mpc.codegen``) and binds it with ctypes
 (``kneeaan.mpc.binding``); without a C compiler it falls back, with a warning, to the
 interpreted casadi Functions (same numbers, ~100× slower). ``step`` warm-starts from the
-previous primal and dual solution shifted by one control period; the first step after
-``build``/``reset`` is converged from a cold start (DESIGN §5).
+previous primal solution shifted by one control period and its multipliers as they are
+(``kneeaan.mpc.sqp``); the first step after ``build``/``reset``, and the step after
+``cold_restart_after`` failed ones in a row, is converged from a cold start (DESIGN §5).
+A failed step leaves the last good solution as the next step's warm start.
 
 A tick first solves the hard-bounded QP (half the KKT system); it keeps that solution only
 when it is provably the soft-bounded QP's (every state-bound multiplier within the exact
