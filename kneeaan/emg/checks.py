@@ -137,30 +137,44 @@ class SignalVerdict:
 
 def _window_stats(x: np.ndarray, settings: SignalCheckSettings,
                   basis: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, ...]:
-    """Per-channel peak-to-peak, clipped fraction and mains fraction of a finite window."""
-    n = x.shape[0]
-    ptp = x.max(axis=0) - x.min(axis=0)
-    absx = np.abs(x)
-    if settings.saturation_mv is not None:
-        clipped = np.count_nonzero(absx >= 0.999 * settings.saturation_mv, axis=0) / n
+    """Per-channel peak-to-peak, clipped fraction and mains fraction of a finite window.
+
+    ``x`` is channel-major, shape (n_channels, n_samples): each channel's samples are
+    contiguous, so every reduction runs along a contiguous row (a reduction over axis 0 of
+    a time-major (n, 2) window costs ~8x more).
+    """
+    n, n_ch = x.shape[1], x.shape[0]
+    x_max = x.max(axis=1)
+    x_min = x.min(axis=1)
+    ptp = x_max - x_min
+    sum_sq = np.einsum("ij,ij->i", x, x)
+    sat_mv = settings.saturation_mv
+    if sat_mv is not None:
+        clipped = np.count_nonzero(np.abs(x) >= 0.999 * sat_mv, axis=1) / n
     else:
-        peak = absx.max(axis=0)
-        clipped = np.count_nonzero(absx >= 0.999 * peak, axis=0) / n
-        rms = np.sqrt((x * x).mean(axis=0))
-        # a natural crest factor means the plateau is quantisation, not clipping
-        real_plateau = (peak < settings.saturation_crest * rms) & (
-            peak >= settings.saturation_min_mv)
-        clipped = np.where(real_plateau, clipped, 0.0)
-    if basis is None:
-        mains = np.full(x.shape[1], np.nan)
-    else:
+        clipped = np.zeros(n_ch)
+        for ch in range(n_ch):
+            peak = max(float(x_max[ch]), -float(x_min[ch]))  # max |x|
+            rms = math.sqrt(float(sum_sq[ch]) / n)
+            # a natural crest factor means the plateau is quantisation, not clipping: the
+            # clipped count is only taken on a channel with a real plateau
+            if peak < settings.saturation_crest * rms and peak >= settings.saturation_min_mv:
+                clipped[ch] = np.count_nonzero(np.abs(x[ch]) >= 0.999 * peak) / n
+    mains = np.full(n_ch, np.nan)
+    if basis is not None:
         rows, sums = basis
-        mean = x.mean(axis=0)
-        var = np.maximum((x * x).mean(axis=0) - mean * mean, 0.0)
-        proj = rows @ x - sums[:, None] * mean[None, :]  # cos, sin projections (2, n_ch)
-        amp2 = (2.0 / n) ** 2 * (proj * proj).sum(axis=0)  # squared mains amplitude, mV²
-        safe_var = np.where(var > 0, var, 1.0)
-        mains = np.where(var > 0, 0.5 * amp2 / safe_var, 0.0)
+        sum_x = x.sum(axis=1)
+        proj_raw = x @ rows.T  # (n_ch, 2): cos and sin projections
+        for ch in range(n_ch):
+            mean = float(sum_x[ch]) / n
+            var = float(sum_sq[ch]) / n - mean * mean
+            if var > 0:
+                pc = float(proj_raw[ch, 0]) - float(sums[0]) * mean
+                ps = float(proj_raw[ch, 1]) - float(sums[1]) * mean
+                amp2 = (2.0 / n) ** 2 * (pc * pc + ps * ps)  # squared mains amplitude, mV²
+                mains[ch] = 0.5 * amp2 / var
+            else:
+                mains[ch] = 0.0
     return ptp, clipped, mains
 
 
@@ -219,7 +233,7 @@ def check_window(raw, fs_hz: float, settings: SignalCheckSettings | None = None
         raise DataError(f"EMG window must be (n_samples >= 2, n_channels), got {x.shape}")
     finite = np.isfinite(x).all(axis=0)
     clean = np.where(np.isfinite(x), x, 0.0)
-    ptp, clipped, mains = _window_stats(clean, settings,
+    ptp, clipped, mains = _window_stats(clean.T.copy(), settings,
                                         _mains_basis(x.shape[0], fs_hz, settings.mains_hz))
     faults = _faults(ptp, clipped, mains, settings)
     verdicts = []
@@ -245,11 +259,11 @@ class SignalMonitor:
 
     Notes
     -----
-    Samples go into a doubled ring buffer, so the window is always one contiguous slice in
-    time order. Non-finite samples and staleness are judged on every :meth:`update`;
-    flat, saturation and mains every ``check_interval_s`` once the window is full (before
-    that those bits stay clear). A non-finite sample latches ``NONFINITE`` on its channel
-    until it has left the window.
+    Samples go into a doubled, channel-major ring buffer, so the window is always one
+    contiguous slice per channel in time order. Non-finite samples and staleness are judged
+    on every :meth:`update`; flat, saturation and mains every ``check_interval_s`` once the
+    window is full (before that those bits stay clear). A non-finite sample latches
+    ``NONFINITE`` on its channel until it has left the window.
     """
 
     def __init__(self, fs_hz: float, n_channels: int = 2,
@@ -258,8 +272,8 @@ class SignalMonitor:
         self.fs_hz = float(fs_hz)
         self.n_channels = int(n_channels)
         self._n = max(2, int(round(self.settings.window_s * self.fs_hz)))
-        self._ring = np.zeros((2 * self._n, self.n_channels))
-        self._write = 0  # next write position; the full window is ring[write:write + n]
+        self._ring = np.zeros((self.n_channels, 2 * self._n))
+        self._write = 0  # next write position; the full window is ring[:, write:write + n]
         self._count = 0  # samples held (saturates at the window length)
         self._since_check = 0
         self._check_every = max(1, int(round(self.settings.check_interval_s * self.fs_hz)))
@@ -285,12 +299,13 @@ class SignalMonitor:
         w = self._write
         first = min(k, n - w)
         ring = self._ring
-        ring[w:w + first] = x[:first]
-        ring[w + n:w + n + first] = x[:first]
+        xt = x.T
+        ring[:, w:w + first] = xt[:, :first]
+        ring[:, w + n:w + n + first] = xt[:, :first]
         rest = k - first
         if rest:
-            ring[:rest] = x[first:]
-            ring[n:n + rest] = x[first:]
+            ring[:, :rest] = xt[:, first:]
+            ring[:, n:n + rest] = xt[:, first:]
         self._write = (w + k) % n
         self._count = min(n, self._count + k)
 
@@ -329,7 +344,7 @@ class SignalMonitor:
             self._last_sample_t = t_s
         if self._count == self._n and self._since_check >= self._check_every:
             self._since_check = 0
-            window = self._ring[self._write:self._write + self._n]
+            window = self._ring[:, self._write:self._write + self._n]
             self._stats = _window_stats(window, self.settings, self._basis)
             self._window_faults = _faults(*self._stats, self.settings)
         status = 0
