@@ -16,17 +16,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # like the controller process; before numpy
 
-from kneeaan.config import CONDITIONS
-from kneeaan.control.law import ControlLaw, LawConfig
-from kneeaan.control.runner import control_arrays, run_closed_loop
-from kneeaan.emg import EnvelopeSettings, causal_delay
-from kneeaan.hardware.sim import PAPER_EXO, SimBackend, SimulatorSettings, load_virtual_subject
-from kneeaan.hte import HteModel
-from kneeaan.report.metrics import session_metrics
+import numpy as np  # noqa: E402
+
+from kneeaan.config import CONDITIONS  # noqa: E402
+from kneeaan.control.law import ControlLaw, LawConfig  # noqa: E402
+from kneeaan.control.runner import control_arrays, run_closed_loop  # noqa: E402
+from kneeaan.emg import EnvelopeSettings, causal_delay  # noqa: E402
+from kneeaan.hardware.sim import PAPER_EXO, SimBackend, SimulatorSettings, load_virtual_subject  # noqa: E402
+from kneeaan.hte import HteModel  # noqa: E402
+from kneeaan.report.metrics import session_metrics  # noqa: E402
 
 
 def _percentiles_us(x: np.ndarray) -> dict[str, float]:

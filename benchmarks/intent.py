@@ -13,14 +13,17 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
 import time
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # like the controller process; before numpy
 
-from kneeaan.emg import EnvelopeFilter
-from kneeaan.fla import ModeDetector
-from kneeaan.hte import HorizonPredictor, HorizonSettings, HteModel
-from kneeaan.trajectory import HaltingReference, SinusoidReference
+import numpy as np  # noqa: E402
+
+from kneeaan.emg import EnvelopeFilter  # noqa: E402
+from kneeaan.fla import ModeDetector  # noqa: E402
+from kneeaan.hte import HorizonPredictor, HorizonSettings, HteModel  # noqa: E402
+from kneeaan.trajectory import HaltingReference, SinusoidReference  # noqa: E402
 
 EMG_HZ, RATE_HZ, N = 2048.0, 500.0, 20
 

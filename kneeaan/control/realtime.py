@@ -101,6 +101,9 @@ BACKEND_FAULTS = ("emg-dropout", "emg-saturation", "encoder-nan", "joint-limit")
 LAW_FAULTS = ("solver-failure", "overrun")
 FAULT_KINDS = BACKEND_FAULTS + LAW_FAULTS
 
+#: Environment variable that caps OpenBLAS's threads in the spawned controller process.
+_BLAS_THREADS_ENV = "OPENBLAS_NUM_THREADS"
+
 
 def parse_sim_fault(text: str) -> SimFault:
     """Parse ``KIND@SECONDS`` (e.g. ``encoder-nan@3.5``) of any ``FAULT_KINDS``.
@@ -673,7 +676,16 @@ class ControllerProcess:
         self._process = ctx.Process(target=controller_main, name="kneeaan-controller",
                                     args=(self.spec.model_dump_json(), self.channel.names),
                                     daemon=False)
-        self._process.start()
+        # one OpenBLAS thread in the controller: its idle worker threads spin and compete
+        # with the loop for the CPU (docs/performance.md). The spawned interpreter imports
+        # numpy afresh and inherits this environment; a value the user set wins.
+        previous = os.environ.get(_BLAS_THREADS_ENV)
+        os.environ.setdefault(_BLAS_THREADS_ENV, "1")
+        try:
+            self._process.start()
+        finally:
+            if previous is None:
+                del os.environ[_BLAS_THREADS_ENV]
 
     def wait_ready(self, timeout_s: float | None = None, poll=None) -> None:
         """Wait until the controller is ready; raise its error if it failed to build.
