@@ -405,6 +405,17 @@ class Selection:
     efforts: dict = field(default_factory=dict)  # label -> [ext, flex] mV
 
 
+def _choose_trial(usable: Sequence[LoggedTrial]) -> tuple[LoggedTrial | None, bool]:
+    """The trial to fit among usable repeats: the last complete one, else the longest
+    truncated one; and whether it is truncated (None, False when nothing is usable)."""
+    complete = [tr for tr in usable if not tr.truncated]
+    if complete:
+        return complete[-1], False
+    if usable:
+        return max(usable, key=lambda tr: tr.duration_s), True
+    return None, False
+
+
 def select_identification_trials(trials: Sequence[LoggedTrial], settings: CalibrationSettings,
                                  *, check_effort: bool) -> Selection:
     """Per frequency: the last complete trial without effort, else the longest truncated.
@@ -439,17 +450,15 @@ def select_identification_trials(trials: Sequence[LoggedTrial], settings: Calibr
                     f"({tr.cut}); at least {min_s:g} s needed, not used")))
                 continue
             usable.append(tr)
-        complete = [tr for tr in usable if not tr.truncated]
-        if complete:
-            chosen.append(complete[-1])
-            continue
-        if usable:
-            best = max(usable, key=lambda tr: tr.duration_s)
-            issues.append(_issue(label, "truncated", (
-                f"{best.label} in {Path(best.log).name}: {best.duration_s:.2f} s usable of "
-                f"{best.planned_s:g} s ({best.cut}); fitted as it is")))
+        best, truncated = _choose_trial(usable)
+        if best is not None:
+            if truncated:
+                issues.append(_issue(label, "truncated", (
+                    f"{best.label} in {Path(best.log).name}: {best.duration_s:.2f} s usable "
+                    f"of {best.planned_s:g} s ({best.cut}); fitted as it is")))
             chosen.append(best)
-        rerun.append(f)
+        if best is None or truncated:
+            rerun.append(f)
     return Selection(tuple(chosen), tuple(issues), tuple(rerun), efforts)
 
 
@@ -583,18 +592,16 @@ def select_hte_trials(trials: Sequence[LoggedTrial], settings: CalibrationSettin
                     f"{need_s:g} s needed, not used")))
                 continue
             usable.append(kept)
-        complete = [tr for tr in usable if not tr.truncated]
-        if complete:
-            chosen.append(complete[-1])
-            continue
-        if usable:
-            best = max(usable, key=lambda tr: tr.duration_s)
-            issues.append(_issue(cond, "truncated", (
-                f"{best.label} in {Path(best.log).name}: {best.duration_s:.2f} s after the "
-                f"lead-in of {best.planned_s - lead_in_s:g} s planned ({best.cut}); "
-                "fitted as it is")))
+        best, truncated = _choose_trial(usable)
+        if best is not None:
+            if truncated:
+                issues.append(_issue(cond, "truncated", (
+                    f"{best.label} in {Path(best.log).name}: {best.duration_s:.2f} s after "
+                    f"the lead-in of {best.planned_s - lead_in_s:g} s planned ({best.cut}); "
+                    "fitted as it is")))
             chosen.append(best)
-        rerun.append(cond)
+        if best is None or truncated:
+            rerun.append(cond)
     return Selection(tuple(chosen), tuple(issues), tuple(rerun))
 
 

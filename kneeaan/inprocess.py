@@ -18,7 +18,6 @@ safe stop (a ``KeyboardInterrupt`` closes the log where it is: there is no perso
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -76,12 +75,6 @@ class _InProcessLoop(RealtimeLoop):
             self.rows += len(records)
 
 
-def _jsonable_config(obj) -> dict:
-    if hasattr(obj, "model_dump"):
-        return obj.model_dump(mode="json")
-    return json.loads(json.dumps(obj))
-
-
 def run_session_in_process(
     plan: SessionPlan,
     *,
@@ -116,7 +109,7 @@ def run_session_in_process(
     NotCalibratedError
         The mode needs a calibration the law configuration lacks (nothing is logged).
     """
-    from kneeaan.session import SessionResult
+    from kneeaan.session import SessionResult, law_config_payload
     from kneeaan.session_summary import summarize_log
     from kneeaan.storage import SessionLogWriter
 
@@ -127,7 +120,7 @@ def run_session_in_process(
     log_path = Path(log_path)
     if log_path.exists():
         raise ConfigError(f"session log {log_path} already exists; refusing to overwrite it")
-    spec = ControllerSpec(law=_jsonable_config(law_config), backend=backend, plan=plan,
+    spec = ControllerSpec(law=law_config_payload(law_config), backend=backend, plan=plan,
                           loop=loop)
     law = build_law(spec.law, paced=False)
     device = build_backend(spec.backend)

@@ -127,7 +127,8 @@ class _SignalForwarder:
             signal.signal(sig, handler)
 
 
-def _jsonable_config(obj) -> dict:
+def law_config_payload(obj) -> dict:
+    """A law configuration (``LawConfig`` or plain data) as the JSON data a controller gets."""
     if hasattr(obj, "model_dump"):
         return obj.model_dump(mode="json")
     return json.loads(json.dumps(obj))
@@ -185,7 +186,7 @@ def run_session(
     log_path = Path(log_path)
     if log_path.exists():
         raise ConfigError(f"session log {log_path} already exists; refusing to overwrite it")
-    spec = ControllerSpec(law=_jsonable_config(law_config), backend=backend, plan=plan,
+    spec = ControllerSpec(law=law_config_payload(law_config), backend=backend, plan=plan,
                           loop=loop)
     with_sim = backend.kind == "sim"
     controller = ControllerProcess(spec)
