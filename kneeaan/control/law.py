@@ -36,7 +36,7 @@ from kneeaan.control.presets import (
     TorqueReference,
     describe_differences,
 )
-from kneeaan.control.record import MAX_EMG_PER_TICK
+from kneeaan.control.record import MAX_EMG_PER_TICK, RECORD_DTYPE
 from kneeaan.control.safety import SafetySettings, SafetySupervisor
 from kneeaan.emg import EnvelopeFilter, EnvelopeSettings
 from kneeaan.errors import ConfigError, check_option
@@ -48,6 +48,17 @@ from kneeaan.mpc import MpcSettings, MpcSolver
 from kneeaan.trajectory import HaltingReference, HaltingSettings, SinusoidReference
 
 FAULT_KINDS = ("solver-failure", "overrun")
+
+#: The record's float fields the law writes every tick, in record order. They are contiguous
+#: in ``RECORD_DTYPE``, so one float64 view over them takes the whole row in one assignment
+#: (a structured field write costs ~0.15 µs on a 0-d record and ~0.5 µs on a ``np.void``).
+_TICK_FLOATS = ("t", "theta", "theta_dot", "theta_ref", "theta_dot_ref", "ref_phase", "tau_e",
+                "tau_e_measured", "tau_h_hat", "mu_a", "mu_s", "mode_weight", "cost",
+                "solve_time")
+_TICK_FLOATS_OFFSET = RECORD_DTYPE.fields[_TICK_FLOATS[0]][1]
+_TICK_FLOATS_CONTIGUOUS = all(
+    RECORD_DTYPE.fields[name] == (np.dtype(np.float64), _TICK_FLOATS_OFFSET + 8 * i)
+    for i, name in enumerate(_TICK_FLOATS))
 
 #: Run-time adjustable parameters (``ControlLaw.set_parameter``) and their ranges.
 RUNTIME_PARAMETERS = {"p_a": (0.0, 1.0), "p_s": (0.0, 1.0), "r_th": (0.0, 1.0)}
@@ -214,6 +225,25 @@ class LawConfig(FrozenModel):
         return describe_differences(self)
 
 
+class _RecordViews:
+    """Views over the fields of one 0-d record of ``RECORD_DTYPE`` the law writes per tick."""
+
+    def __init__(self, out: np.ndarray) -> None:
+        self.record = out
+        self.floats = np.frombuffer(out, np.float64, len(_TICK_FLOATS), _TICK_FLOATS_OFFSET)
+        self.emg_t = out["emg_t"]
+        self.emg_raw = out["emg_raw"]
+        self.emg_envelope = out["emg_envelope"]
+
+
+def _record_views(out) -> _RecordViews | None:
+    """Views over ``out`` if it is a writable 0-d record (None: write field by field)."""
+    if (_TICK_FLOATS_CONTIGUOUS and isinstance(out, np.ndarray) and out.dtype == RECORD_DTYPE
+            and out.ndim == 0 and out.flags.c_contiguous and out.flags.writeable):
+        return _RecordViews(out)
+    return None
+
+
 class ControlLaw:
     """The per-tick law of DESIGN §3 with its safety supervisor.
 
@@ -264,6 +294,7 @@ class ControlLaw:
         self._mu_s_last = 0.0
         self._estop = False
         self._pending_stop: tuple[str, str, bool] | None = None
+        self._views: _RecordViews | None = None  # of the last record passed to tick
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -416,7 +447,9 @@ class ControlLaw:
             EMG samples that arrived since the previous tick.
         out : numpy.void or 0-d structured ndarray of ``RECORD_DTYPE``
             The tick's record; every field except ``tick``, ``compute_time``, ``lateness``
-            and ``sim_*`` is written.
+            and ``sim_*`` is written. The real-time loop passes the same 0-d record every
+            tick: the law keeps views over its fields (writing a ``np.void`` field by field
+            costs several µs more).
 
         Returns
         -------
@@ -425,6 +458,9 @@ class ControlLaw:
         """
         if not self._started:
             self.start(feedback)
+        views = self._views
+        if views is None or views.record is not out:
+            views = self._views = _record_views(out)
         cfg = self.cfg
         sup = self._safety
         sup.begin_tick()
@@ -455,8 +491,14 @@ class ControlLaw:
                         f"{MAX_EMG_PER_TICK} (the envelope used all)")
         out["emg_count"] = k_raw
         if k_raw:
-            out["emg_t"][:k_raw] = emg.t_s[n_raw - k_raw:]
-            out["emg_raw"][:k_raw, :emg.samples_mv.shape[1]] = emg.samples_mv[n_raw - k_raw:]
+            emg_t, emg_raw = (views.emg_t, views.emg_raw) if views is not None else (
+                out["emg_t"], out["emg_raw"])
+            if k_raw == n_raw:
+                emg_t[:k_raw] = emg.t_s
+                emg_raw[:k_raw, :emg.samples_mv.shape[1]] = emg.samples_mv
+            else:
+                emg_t[:k_raw] = emg.t_s[n_raw - k_raw:]
+                emg_raw[:k_raw, :emg.samples_mv.shape[1]] = emg.samples_mv[n_raw - k_raw:]
 
         # 2. HTE now and over the horizon
         hte_on = self._predictor is not None and sup.emg_ok
@@ -518,12 +560,14 @@ class ControlLaw:
                                        self._mode_weight_h)
             solve_time = result.solve_time_s
             ok = bool(result.ok) and math.isfinite(result.tau_e)
-            detail = f"solver status {result.status!r}"
-            if self._fault_active("solver-failure", t):
+            detail = ""  # the event text, built only when the step is not used
+            if not ok:
+                detail = f"solver status {result.status!r}"
+            if self._faults and self._fault_active("solver-failure", t):
                 ok, detail = False, "injected solver failure"
             budget = cfg.safety.solve_budget_s
             overrun = budget is not None and solve_time > budget
-            if self._fault_active("overrun", t):
+            if self._faults and self._fault_active("overrun", t):
                 overrun, detail = True, "injected overrun"
             elif overrun:
                 detail = f"solve took {solve_time * 1e3:.3f} ms"
@@ -551,22 +595,17 @@ class ControlLaw:
         if self._estop:
             flags |= Flag.ESTOP
 
-        out["t"] = t
-        out["theta"] = theta
-        out["theta_dot"] = theta_dot
-        out["theta_ref"] = theta_ref
-        out["theta_dot_ref"] = theta_dot_ref
-        out["ref_phase"] = href.phase
-        out["tau_e"] = tau_e
-        out["tau_e_measured"] = feedback.tau_e_measured
-        out["tau_h_hat"] = tau_h_hat
-        out["mu_a"] = mu_a
-        out["mu_s"] = mu_s
-        out["mode_weight"] = self._mode_weight_h[0]
-        out["cost"] = cost
-        out["solve_time"] = solve_time
+        row = (t, theta, theta_dot, theta_ref, theta_dot_ref, href.phase, tau_e,
+               feedback.tau_e_measured, tau_h_hat, mu_a, mu_s, self._mode_weight_h[0], cost,
+               solve_time)
         out["flags"] = flags
-        out["emg_envelope"][:env.shape[0]] = env
+        if views is not None:
+            views.floats[:] = row
+            views.emg_envelope[:env.shape[0]] = env
+        else:
+            for name, value in zip(_TICK_FLOATS, row, strict=True):
+                out[name] = value
+            out["emg_envelope"][:env.shape[0]] = env
         return tau_e
 
 

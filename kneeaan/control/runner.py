@@ -65,7 +65,7 @@ def run_closed_loop(
         if before_tick is not None:
             before_tick(i, feedback.t_s)
         chunk = emg.read()
-        rec = records[i]
+        rec = records[i:i + 1].reshape(())  # a 0-d view, as the real-time loop passes
         t0 = clock()
         tau_e = law.tick(feedback, chunk, rec)
         compute = clock() - t0

@@ -273,12 +273,15 @@ class SignalMonitor:
         self.n_channels = int(n_channels)
         self._n = max(2, int(round(self.settings.window_s * self.fs_hz)))
         self._ring = np.zeros((self.n_channels, 2 * self._n))
+        # the same memory as (channel, copy, sample): one assignment writes both copies
+        self._ring_pairs = self._ring.reshape(self.n_channels, 2, self._n)
         self._write = 0  # next write position; the full window is ring[:, write:write + n]
         self._count = 0  # samples held (saturates at the window length)
         self._since_check = 0
         self._check_every = max(1, int(round(self.settings.check_interval_s * self.fs_hz)))
         self._basis = _mains_basis(self._n, self.fs_hz, self.settings.mains_hz)
-        self._last_nonfinite = np.full(self.n_channels, -1, dtype=np.int64)  # sample index
+        self._last_nonfinite = [-1] * self.n_channels  # sample index (Python ints: per tick)
+        self._stale_after_s = self.settings.stale_after_s
         self._total = 0
         self._last_sample_t: float | None = None
         self._stale = False
@@ -298,14 +301,13 @@ class SignalMonitor:
         k = x.shape[0]
         w = self._write
         first = min(k, n - w)
-        ring = self._ring
-        xt = x.T
-        ring[:, w:w + first] = xt[:, :first]
-        ring[:, w + n:w + n + first] = xt[:, :first]
-        rest = k - first
-        if rest:
-            ring[:, :rest] = xt[:, first:]
-            ring[:, n:n + rest] = xt[:, first:]
+        pairs = self._ring_pairs
+        xt = x.T[:, None, :]
+        if first == k:
+            pairs[:, :, w:w + k] = xt
+        else:
+            pairs[:, :, w:w + first] = xt[:, :, :first]
+            pairs[:, :, :k - first] = xt[:, :, first:]
         self._write = (w + k) % n
         self._count = min(n, self._count + k)
 
@@ -326,11 +328,12 @@ class SignalMonitor:
         int
             Union of :class:`SignalFault` bits over all channels (0 when clean).
         """
-        x = np.asarray(chunk, dtype=float)
+        x = chunk if type(chunk) is np.ndarray and chunk.dtype == np.float64 else np.asarray(
+            chunk, dtype=float)
         k = x.shape[0]
         if k:
-            bad = ~np.isfinite(x)
-            if bad.any():
+            # the sum is finite when every sample is (an overflowing sum only costs the check)
+            if not math.isfinite(x.sum()) and (bad := ~np.isfinite(x)).any():
                 rows = np.nonzero(bad.any(axis=1))[0]
                 for ch in np.nonzero(bad.any(axis=0))[0]:
                     last_row = rows[bad[rows, ch]].max()
@@ -347,9 +350,9 @@ class SignalMonitor:
             window = self._ring[:, self._write:self._write + self._n]
             self._stats = _window_stats(window, self.settings, self._basis)
             self._window_faults = _faults(*self._stats, self.settings)
-        status = 0
-        is_stale = stale or (t_s - self._last_sample_t > self.settings.stale_after_s)
+        is_stale = stale or (t_s - self._last_sample_t > self._stale_after_s)
         self._stale = is_stale
+        status = 0
         for ch in range(self.n_channels):
             status |= self._channel_bits(ch)
         self.status = status
