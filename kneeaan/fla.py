@@ -209,6 +209,7 @@ class ModeDetector:
         self._gc, self._g_scale = g.c, 1.0 / (math.sqrt(2.0) * g.sigma)
         self._gain = np.array([[s[0]] for s in self._sig] + [[self._g_scale]])
         self._offset = np.array([[s[0] * s[1]] for s in self._sig] + [[self._g_scale * g.c]])
+        self._gain_tau, self._gain_vel = self._gain[:2], self._gain[2:]
         self._z = np.empty((5, n))
         self._z_tau, self._z_vel = self._z[:2], self._z[2:]
         self._f = np.empty((5, n))
@@ -258,9 +259,9 @@ class ModeDetector:
             θ̇r over the horizon, rad/s.
         """
         z = self._z
-        np.copyto(self._z_tau, tau_h_hat)
-        np.copyto(self._z_vel, theta_dot_ref)
-        np.multiply(z, self._gain, out=z)
+        # z = gain·x − offset per membership row (the inputs broadcast over their rows)
+        np.multiply(tau_h_hat, self._gain_tau, out=self._z_tau)
+        np.multiply(theta_dot_ref, self._gain_vel, out=self._z_vel)
         np.subtract(z, self._offset, out=z)
         expit(self._z_sig, out=self._f_sig)
         g = self._f_gauss
