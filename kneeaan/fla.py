@@ -224,6 +224,8 @@ class ModeDetector:
         self._rules = np.array([[1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
                                 [0.0, 1.0, 1.0, 1.0, 0.0, 1.0]])
         self._mu = np.empty((2, n))
+        self._ones = np.ones((2, n))  # clip bounds as arrays: cheaper than Python floats
+        self._zeros_n = np.zeros(n)
         self.mu_a, self.mu_s = self._mu[0], self._mu[1]
         self.mode_weight = np.empty(n)
         self.set_penalties(p_a, p_s)
@@ -271,9 +273,9 @@ class ModeDetector:
         np.multiply(self._f_tau_b, self._f_vel_b, out=self._prod)
         np.dot(self._rules, self._prod_flat, out=self._mu)
         # clip to [0, 1]: the products are ≥ 0 already, and with μ ≤ 1 and pA, pS ≥ 0, m ≤ 1
-        np.minimum(self._mu, 1.0, out=self._mu)
+        np.minimum(self._mu, self._ones, out=self._mu)
         m = self.mode_weight
         np.dot(self._penalties, self._mu, out=m)
-        np.subtract(1.0, m, out=m)
-        np.maximum(m, 0.0, out=m)
+        np.subtract(self._ones[0], m, out=m)
+        np.maximum(m, self._zeros_n, out=m)
         return m

@@ -298,6 +298,8 @@ class HorizonPredictor:
         self.tau_h_hat = np.zeros(n)
         self._tail = self.tau_h_hat[self._known:]
         self._clip = self.settings.clip_nm
+        if self._clip is not None:
+            self._clip_lo, self._clip_hi = np.float64(-self._clip), np.float64(self._clip)
 
     def reset(self) -> None:
         """Forget the history (e.g. after an EMG fault)."""
@@ -340,7 +342,9 @@ class HorizonPredictor:
         elif known < self.horizon_steps:
             self._tail.fill(value)
         if self._clip is not None:
-            np.clip(out, -self._clip, self._clip, out=out)
+            # np.clip's Python wrapper costs ~3 µs here; the two ufuncs give the same values
+            np.maximum(out, self._clip_lo, out=out)
+            np.minimum(out, self._clip_hi, out=out)
         return out
 
 

@@ -133,6 +133,13 @@ class HaltingReference:
         self._offsets = dt_s * np.arange(n)
         self._w = 2 * math.pi * reference.frequency_hz
         self._arg = np.empty(n)
+        # the constant factors of _fill as arrays: a ufunc with a Python-float operand costs
+        # ~0.7 µs more per call than with an array (same values, element by element)
+        self._w_n = np.full(n, self._w)
+        self._pi_n = np.full(n, math.pi)
+        self._dot_gain_n = np.full(n, -reference.amplitude_rad * self._w)
+        self._amp_n = np.full(n, reference.amplitude_rad)
+        self._offset_n = np.full(n, reference.offset_rad)
         self.theta_ref = np.empty(n)
         self.theta_dot_ref = np.empty(n)
         self.theta_dot_fla = np.empty(n)
@@ -168,17 +175,17 @@ class HaltingReference:
     def _fill(self) -> None:
         ref, w, arg = self.reference, self._w, self._arg
         np.add(self._offsets, self.clock_s, out=arg)
-        np.multiply(arg, w, out=arg)
-        np.subtract(arg, math.pi, out=arg)
+        np.multiply(arg, self._w_n, out=arg)
+        np.subtract(arg, self._pi_n, out=arg)
         # θ̇ the reference has (or would have, on resuming) at each horizon sample
         np.sin(arg, out=self.theta_dot_fla)
-        np.multiply(self.theta_dot_fla, -ref.amplitude_rad * w, out=self.theta_dot_fla)
+        np.multiply(self.theta_dot_fla, self._dot_gain_n, out=self.theta_dot_fla)
         if self.halted:
             self.theta_ref.fill(ref.offset_rad + ref.amplitude_rad
                                 * math.cos(w * self.clock_s - math.pi))
             self.theta_dot_ref.fill(0.0)
         else:
             np.cos(arg, out=self.theta_ref)
-            np.multiply(self.theta_ref, ref.amplitude_rad, out=self.theta_ref)
-            np.add(self.theta_ref, ref.offset_rad, out=self.theta_ref)
-            self.theta_dot_ref[:] = self.theta_dot_fla
+            np.multiply(self.theta_ref, self._amp_n, out=self.theta_ref)
+            np.add(self.theta_ref, self._offset_n, out=self.theta_ref)
+            np.copyto(self.theta_dot_ref, self.theta_dot_fla)

@@ -266,6 +266,9 @@ class ControlLaw:
         self._tau_h_h = np.zeros(n)
         self._mode_weight_h = np.ones(n)
         self._m_ramp = np.empty(n)
+        rise = cfg.mode_weight_rise_per_s
+        # how much m may rise from now to each interval start: rise · t_k (constant)
+        self._m_rise = self._offsets[:n] * rise if rise is not None else None
         self._m_last = 1.0
         self._plan = np.zeros(n)
         self._plan_t = -math.inf
@@ -540,8 +543,7 @@ class ControlLaw:
             if rise is not None:
                 # m may fall at once but rise at most `rise` per second, over the horizon too
                 m_now = min(self._mode_weight_h[0], self._m_last + rise * dt)
-                np.multiply(self._offsets[:self._n], rise, out=self._m_ramp)
-                self._m_ramp += m_now
+                np.add(self._m_rise, m_now, out=self._m_ramp)
                 np.minimum(self._mode_weight_h, self._m_ramp, out=self._mode_weight_h)
             self._m_last = float(self._mode_weight_h[0])
         elif self._uses_mpc:
