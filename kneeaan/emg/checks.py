@@ -147,34 +147,40 @@ def _window_stats(x: np.ndarray, settings: SignalCheckSettings,
     x_max = x.max(axis=1)
     x_min = x.min(axis=1)
     ptp = x_max - x_min
-    sum_sq = np.einsum("ij,ij->i", x, x)
+    sum_sq_ch = np.einsum("ij,ij->i", x, x).tolist()  # Python floats for the scalar tail
     sat_mv = settings.saturation_mv
     if sat_mv is not None:
         clipped = np.count_nonzero(np.abs(x) >= 0.999 * sat_mv, axis=1) / n
     else:
-        clipped = np.zeros(n_ch)
-        for ch in range(n_ch):
-            peak = max(float(x_max[ch]), -float(x_min[ch]))  # max |x|
-            rms = math.sqrt(float(sum_sq[ch]) / n)
+        clipped_ch = [0.0] * n_ch
+        for ch, (hi, lo, sq) in enumerate(zip(x_max.tolist(), x_min.tolist(), sum_sq_ch,
+                                              strict=True)):
+            peak = max(hi, -lo)  # max |x|
+            rms = math.sqrt(sq / n)
             # a natural crest factor means the plateau is quantisation, not clipping: the
             # clipped count is only taken on a channel with a real plateau
             if peak < settings.saturation_crest * rms and peak >= settings.saturation_min_mv:
-                clipped[ch] = np.count_nonzero(np.abs(x[ch]) >= 0.999 * peak) / n
-    mains = np.full(n_ch, np.nan)
-    if basis is not None:
+                clipped_ch[ch] = np.count_nonzero(np.abs(x[ch]) >= 0.999 * peak) / n
+        clipped = np.array(clipped_ch)
+    if basis is None:
+        mains = np.full(n_ch, np.nan)
+    else:
         rows, sums = basis
-        sum_x = x.sum(axis=1)
-        proj_raw = x @ rows.T  # (n_ch, 2): cos and sin projections
-        for ch in range(n_ch):
-            mean = float(sum_x[ch]) / n
-            var = float(sum_sq[ch]) / n - mean * mean
+        sum_c, sum_s = sums.tolist()
+        mains_ch = []
+        projections = (x @ rows.T).tolist()  # per channel: cos and sin projection
+        for sx, sq, (proj_c, proj_s) in zip(x.sum(axis=1).tolist(), sum_sq_ch, projections,
+                                             strict=True):
+            mean = sx / n
+            var = sq / n - mean * mean
             if var > 0:
-                pc = float(proj_raw[ch, 0]) - float(sums[0]) * mean
-                ps = float(proj_raw[ch, 1]) - float(sums[1]) * mean
+                pc = proj_c - sum_c * mean
+                ps = proj_s - sum_s * mean
                 amp2 = (2.0 / n) ** 2 * (pc * pc + ps * ps)  # squared mains amplitude, mV²
-                mains[ch] = 0.5 * amp2 / var
+                mains_ch.append(0.5 * amp2 / var)
             else:
-                mains[ch] = 0.0
+                mains_ch.append(0.0)
+        mains = np.array(mains_ch)
     return ptp, clipped, mains
 
 
@@ -195,15 +201,19 @@ _NONFINITE, _FLAT, _SATURATED, _MAINS, _STALE = (
 
 def _faults(ptp, clipped, mains, settings: SignalCheckSettings) -> list[int]:
     """Fault bits (int) per channel from the window statistics."""
+    flat_mv, range_known = settings.flat_ptp_mv, settings.saturation_mv is not None
+    saturated, mains_limit = settings.saturation_fraction, settings.mains_fraction
     out = []
-    for p, c, m in zip(ptp, clipped, mains, strict=True):
+    # Python floats: comparing numpy scalars costs several µs per window in the loop
+    for p, c, m in zip(np.asarray(ptp).tolist(), np.asarray(clipped).tolist(),
+                       np.asarray(mains).tolist(), strict=True):
         f = 0
-        if p < settings.flat_ptp_mv:
+        if p < flat_mv:
             # stuck at the amplifier's range (all samples clipped) is saturation
-            f |= _SATURATED if settings.saturation_mv is not None and c >= 1.0 else _FLAT
-        elif c >= settings.saturation_fraction:
+            f |= _SATURATED if range_known and c >= 1.0 else _FLAT
+        elif c >= saturated:
             f |= _SATURATED
-        if m > settings.mains_fraction:
+        if m > mains_limit:
             f |= _MAINS
         out.append(f)
     return out
