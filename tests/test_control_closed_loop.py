@@ -81,11 +81,11 @@ def test_paper_resistance_raises_mu_s_and_is_most_compliant(paper, cond):
 @pytest.mark.parametrize("cond", CONDITIONS)
 def test_safe_preset_never_drops_the_leg(safe, cond):
     rec = safe[cond].records
-    # the MPC's bounds are soft (exact L1 penalty): a resisting person pushing the leg into
-    # a bound, or the recovery after compliance, may exceed them slightly
-    assert np.abs(rec["theta_dot"]).max() <= 2.0 + 0.5
-    assert rec["theta"].min() > 0.0 - 0.01  # lower joint limit (θ = 0, shank hanging)
-    assert rec["theta"].max() < 1.4 + 0.05
+    # the joint's limits (DESIGN §1: θ ∈ [0, 1.4] rad, |θ̇| ≤ 2 rad/s) hold in every condition:
+    # the preset keeps the MPC's soft bounds a margin inside them
+    assert np.abs(rec["theta_dot"]).max() <= 2.0
+    assert rec["theta"].min() > 0.0  # lower joint limit (θ = 0, shank hanging)
+    assert rec["theta"].max() < 1.4
 
 
 @pytest.mark.parametrize("cond", ["ER", "FR"])
@@ -95,6 +95,15 @@ def test_safe_preset_is_compliant_and_carries_the_leg_when_resisted(safe, cond):
     assert m.rms_mu_s > 0.5 and m.abs_error_rms > 10 * relaxed.abs_error_rms
     if cond == "ER":  # pushed toward flexion: the gravity-referenced torque cost keeps
         assert m.mean_tau_e > 2.0  # carrying the leg in safety mode
+
+
+def test_safe_preset_moves_the_mpc_bounds_inside_the_limits():
+    cfg = truth_config("safe")
+    solver = cfg.solver_settings()
+    assert solver.theta_bounds == pytest.approx((0.05, 1.35))
+    assert solver.theta_dot_bounds == pytest.approx((-1.5, 1.5))
+    assert truth_config("paper").solver_settings().theta_bounds == cfg.mpc.theta_bounds
+    assert "bound_margin_rad" in truth_config("paper", bound_margin_rad=0.1).differences()
 
 
 def test_soft_start_begins_at_the_measured_torque_without_a_jump(safe):

@@ -174,6 +174,8 @@ class LawConfig(FrozenModel):
     soft_start_s: float = Field(ge=0.0, le=10.0)
     adaptation: bool
     mode_weight_rise_per_s: float | None = Field(gt=0.0)
+    bound_margin_rad: float = Field(ge=0.0, le=0.5)
+    bound_margin_rad_s: float = Field(ge=0.0, le=2.0)
     p_a: float = Field(0.5, ge=0.0, le=1.0)
     p_s: float = Field(1.0, ge=0.0, le=1.0)
     r_th: float = Field(0.8, ge=0.0, le=1.0)
@@ -223,6 +225,25 @@ class LawConfig(FrozenModel):
     def differences(self) -> dict[str, dict[str, object]]:
         """Settings that differ from the preset (see ``describe_differences``)."""
         return describe_differences(self)
+
+    def solver_settings(self) -> MpcSettings:
+        """The MPC settings the solver is built with: ``mpc`` with its state bounds moved
+        ``bound_margin_rad`` / ``bound_margin_rad_s`` inside the configured limits.
+
+        Raises
+        ------
+        ConfigError
+            If a margin leaves an empty bound interval.
+        """
+        (th_lo, th_hi), (v_lo, v_hi) = self.mpc.theta_bounds, self.mpc.theta_dot_bounds
+        th = (th_lo + self.bound_margin_rad, th_hi - self.bound_margin_rad)
+        v = (v_lo + self.bound_margin_rad_s, v_hi - self.bound_margin_rad_s)
+        if not (th[0] < th[1] and v[0] < v[1]):
+            raise ConfigError(
+                f"bound margins {self.bound_margin_rad} rad / {self.bound_margin_rad_s} rad/s "
+                f"leave no room inside theta_bounds {self.mpc.theta_bounds} / "
+                f"theta_dot_bounds {self.mpc.theta_dot_bounds}")
+        return self.mpc.model_copy(update={"theta_bounds": th, "theta_dot_bounds": v})
 
 
 class _RecordViews:
@@ -313,7 +334,7 @@ class ControlLaw:
                              has_hte=cfg.hte is not None)
         solver = None
         if cfg.mode in MPC_MODES:
-            solver = MpcSolver.build(cfg.mpc, cfg.knee)
+            solver = MpcSolver.build(cfg.solver_settings(), cfg.knee)
         return cls(cfg, solver)
 
     # ------------------------------------------------------------------ state

@@ -14,6 +14,8 @@ setting                  ``paper``              ``safe`` (default)
 ``soft_start_s``         0.0 (none)             1.0 s
 ``adaptation``           False (no halting)     False
 ``mode_weight_rise_per_s`` None (unlimited)     2.0 /s (m rises 0 → 1 in ≥ 0.5 s)
+``bound_margin_rad``     0.0                    0.05 rad (MPC θ bounds shrunk)
+``bound_margin_rad_s``   0.0                    0.5 rad/s (MPC θ̇ bounds shrunk)
 =======================  =====================  ==============================
 """
 
@@ -60,6 +62,12 @@ class PresetSettings(FrozenModel):
         at least 1/rate s instead of within one FLA transition, so the MPC does not yank
         a leg that is far from the reference back at full tracking weight (in simulation
         that recovery kick reaches 2.4 rad/s).
+    bound_margin_rad, bound_margin_rad_s : float
+        How far inside the configured joint and velocity limits the MPC's (soft) state
+        bounds lie, rad and rad/s. The MPC's bounds are soft and hold only at the interval
+        ends of its model's prediction, while τ̂h lags the real torque: without a margin a
+        person who suddenly stops resisting lets the leg reach |θ̇| ≈ 2.4 rad/s and the
+        lower joint limit in simulation; with 0.05 rad and 0.5 rad/s it stays within them.
     """
 
     torque_reference: TorqueReference
@@ -68,6 +76,8 @@ class PresetSettings(FrozenModel):
     soft_start_s: float = Field(ge=0.0, le=10.0)
     adaptation: bool
     mode_weight_rise_per_s: float | None = Field(gt=0.0)
+    bound_margin_rad: float = Field(ge=0.0, le=0.5)
+    bound_margin_rad_s: float = Field(ge=0.0, le=2.0)
 
 
 PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
@@ -79,6 +89,8 @@ PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
             soft_start_s=0.0,
             adaptation=False,
             mode_weight_rise_per_s=None,
+            bound_margin_rad=0.0,
+            bound_margin_rad_s=0.0,
         ),
         "safe": PresetSettings(
             torque_reference="gravity",
@@ -87,6 +99,8 @@ PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
             soft_start_s=1.0,
             adaptation=False,
             mode_weight_rise_per_s=2.0,
+            bound_margin_rad=0.05,
+            bound_margin_rad_s=0.5,
         ),
     }
 )
