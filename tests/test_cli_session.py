@@ -92,16 +92,21 @@ def test_json_prints_log_path_and_summary(home, capsys):
 
 
 def _spawn_session(home, duration_s, extra=()):
+    """A paced session in ``pd`` mode: the signal tests are about the process pair, so
+    its tick is kept far from the overrun budget that a loaded 2-core machine could
+    otherwise make the supervisor act on (a burst of overruns is a fault of its own)."""
     env = {**os.environ, "KNEEAAN_HOME": str(home)}
     return subprocess.Popen(
-        [sys.executable, "-m", "kneeaan", "session", "--subject", "S1", "--mode", "passive",
+        [sys.executable, "-m", "kneeaan", "session", "--subject", "S1", "--mode", "pd",
          "--duration", str(duration_s), "--realtime", "--json", *extra],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _wait_for_rows(home, before, min_rows, timeout_s=90.0):
+def _wait_for_rows(home, before, min_rows, proc, timeout_s=90.0):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"the session ended early: {proc.communicate()[1]}")
         new = sorted(set(home.rglob("*.h5")) - before)
         if new:
             try:
@@ -117,7 +122,7 @@ def test_sigterm_gives_a_closed_valid_log(home):
     before = set(home.rglob("*.h5"))
     proc = _spawn_session(home, 60)
     try:
-        path = _wait_for_rows(home, before, 400)
+        path = _wait_for_rows(home, before, 400, proc)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
     finally:
@@ -138,7 +143,7 @@ def test_sigkill_of_the_supervisor_stops_the_controller_and_keeps_the_log(home):
     before = set(home.rglob("*.h5"))
     proc = _spawn_session(home, 60)
     try:
-        path = _wait_for_rows(home, before, 600)
+        path = _wait_for_rows(home, before, 600, proc)
         proc.send_signal(signal.SIGKILL)
         # The controller (a grandchild) still holds stderr: it closes when it exits.
         _, err = proc.communicate(timeout=30)

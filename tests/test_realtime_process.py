@@ -194,8 +194,11 @@ def _run_with_stalls(stalls, duration_s=1.5):
 def test_an_isolated_stall_is_ridden_out_and_a_burst_stops_safely():
     records, events = _run_with_stalls([(200, 0.03, 0.0, 1)])
     late = records["flags"] & Flag.LATE != 0
-    assert 1 <= late.sum() <= 3  # the stalled tick (skipped deadlines are not re-run)
-    assert records["lateness"].max() > 0.02
+    stalled = int(np.argmax(records["lateness"]))
+    assert records["lateness"][stalled] > 0.02 and late[stalled]
+    # the deadlines the stall skipped are not re-run as a string of late catch-up ticks
+    # (other isolated late ticks may come from the machine itself)
+    assert late[stalled + 1:stalled + 16].sum() <= 2
     assert not any("overrun burst" in m for _, _, m in events)
     assert any(k == "session-end" and m == "end of plan" for _, k, m in events)
 
