@@ -31,9 +31,8 @@ from kneeaan.control.presets import (
     DEFAULT_PRESET,
     PRESET_FIELDS,
     PRESETS,
-    HorizonPrediction,
     PresetName,
-    TorqueReference,
+    PresetSettings,
     describe_differences,
 )
 from kneeaan.control.record import MAX_EMG_PER_TICK, RECORD_DTYPE
@@ -128,7 +127,7 @@ class PdGains(FrozenModel):
     kd: float = Field(0.0, ge=0.0)
 
 
-class LawConfig(FrozenModel):
+class LawConfig(PresetSettings):
     """Everything the control law needs, as plain data.
 
     The settings a preset selects (``torque_reference``, ``human_torque_in_model``,
@@ -168,14 +167,6 @@ class LawConfig(FrozenModel):
 
     mode: ModeName = "aan"
     preset: PresetName = DEFAULT_PRESET
-    torque_reference: TorqueReference
-    human_torque_in_model: bool
-    horizon_prediction: HorizonPrediction
-    soft_start_s: float = Field(ge=0.0, le=10.0)
-    adaptation: bool
-    mode_weight_rise_per_s: float | None = Field(gt=0.0)
-    bound_margin_rad: float = Field(ge=0.0, le=0.5)
-    bound_margin_rad_s: float = Field(ge=0.0, le=2.0)
     p_a: float = Field(0.5, ge=0.0, le=1.0)
     p_s: float = Field(1.0, ge=0.0, le=1.0)
     r_th: float = Field(0.8, ge=0.0, le=1.0)
