@@ -4,26 +4,8 @@ import json
 
 import pytest
 
-from kneeaan.cli import main
 from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
 from kneeaan.storage import ProfileStore
-
-
-@pytest.fixture
-def cli(tmp_path, capsys):
-    home = tmp_path / "home"
-
-    def run(*args):
-        try:
-            main(["--home", str(home), *args])
-            code = 0
-        except SystemExit as exc:
-            code = exc.code
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    run.home = home
-    return run
 
 
 def assert_one_line_error(code, out, err, *fragments):

@@ -5,7 +5,6 @@ import os
 
 import pytest
 
-from kneeaan.cli import main
 from kneeaan.errors import NotCalibratedError
 from kneeaan.inprocess import run_session_in_process
 from kneeaan.protocol import load_protocol
@@ -39,23 +38,6 @@ kind = "session"
 condition = "EA"
 instruction = "Help the lift."
 """
-
-
-@pytest.fixture
-def cli(tmp_path, capsys):
-    home = tmp_path / "home"
-
-    def run(*args):
-        try:
-            main(["--home", str(home), *args])
-            code = 0
-        except SystemExit as exc:
-            code = exc.code
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    run.home = home
-    return run
 
 
 def _seeded_subject(cli, subject="S1"):

@@ -141,11 +141,7 @@ class SharedRing:
 
     def unlink(self) -> None:
         """Destroy the block (creating side only, after both sides closed or died)."""
-        if self._owner:
-            try:
-                self._shm.unlink()
-            except FileNotFoundError:
-                pass
+        _unlink_owned(self._shm, self._owner)
 
 
 class SharedRecord:
@@ -185,8 +181,13 @@ class SharedRecord:
 
     def unlink(self) -> None:
         """Destroy the block (creating side only)."""
-        if self._owner:
-            try:
-                self._shm.unlink()
-            except FileNotFoundError:
-                pass
+        _unlink_owned(self._shm, self._owner)
+
+
+def _unlink_owned(shm: shared_memory.SharedMemory, owner: bool) -> None:
+    """Destroy ``shm`` if this side created it; a block already gone is not an error."""
+    if owner:
+        try:
+            shm.unlink()
+        except FileNotFoundError:
+            pass
