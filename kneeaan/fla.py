@@ -21,15 +21,23 @@ Units: τ̂h in N·m, θ̇r in rad/s; μA, μS, m dimensionless.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
+import casadi as ca
 import numpy as np
 from pydantic import Field, model_validator
 from scipy.special import expit
 
+from kneeaan.compiled import codegen
 from kneeaan.config import FrozenModel
 from kneeaan.errors import ConfigError
+
+#: Flags for the FLA kernel: IEEE semantics kept (NaN in gives NaN out), plain -O2 suffices.
+KERNEL_FLAGS = ("-O2", "-fPIC", "-shared")
 
 
 class Sigmoid(FrozenModel):
@@ -169,6 +177,49 @@ def assistance_mode(tau_h_hat, theta_dot_ref, *, p_a: float = 0.5, p_s: float = 
     return AssistanceMode(mu_a=mu_a, mu_s=mu_s, mode_weight=m)
 
 
+def fla_function(membership: MembershipSettings, horizon_steps: int) -> ca.Function:
+    """The FLA over a horizon as a casadi Function (generated to C for the control loop).
+
+    ``fla_horizon(tau_h_hat[N], theta_dot_ref[N], penalties[2]) -> (mu_a[N], mu_s[N], m[N])``
+    with ``penalties = (pA, pS)``: the same equations and clipping as
+    :func:`assistance_mode` (τ̂h in N·m, θ̇r in rad/s). A clip that meets NaN keeps it
+    (as numpy's ``minimum``/``maximum`` do; C's ``fmin`` would drop it).
+    """
+    n = int(horizon_steps)
+    tau = ca.SX.sym("tau_h_hat", n)
+    vel = ca.SX.sym("theta_dot_ref", n)
+    penalties = ca.SX.sym("penalties", 2)
+    mf = membership
+
+    def sigmoid(member: Sigmoid, x):
+        return 1.0 / (1.0 + ca.exp(-member.a * (x - member.c)))
+
+    g = mf.velocity_zero
+    t_neg, t_pos = sigmoid(mf.torque_negative, tau), sigmoid(mf.torque_positive, tau)
+    v_neg, v_pos = sigmoid(mf.velocity_negative, vel), sigmoid(mf.velocity_positive, vel)
+    v_zero = ca.exp(-0.5 * ((vel - g.c) / g.sigma) ** 2)
+    # products are >= 0: only the upper clip of μ and the lower clip of m can act
+    mu_a = t_neg * v_neg + t_pos * v_pos
+    mu_a = ca.if_else(mu_a > 1.0, 1.0, mu_a)
+    mu_s = t_neg * (v_zero + v_pos) + t_pos * (v_zero + v_neg)
+    mu_s = ca.if_else(mu_s > 1.0, 1.0, mu_s)
+    m = 1.0 - (penalties[0] * mu_a + penalties[1] * mu_s)
+    m = ca.if_else(m < 0.0, 0.0, m)
+    return ca.Function("fla_horizon", [tau, vel, penalties], [mu_a, mu_s, m],
+                       ["tau_h_hat", "theta_dot_ref", "penalties"], ["mu_a", "mu_s", "m"])
+
+
+@functools.lru_cache(maxsize=16)
+def _fla_kernel(membership: MembershipSettings, horizon_steps: int,
+                cache_dir: Path | str | None):
+    """The compiled :func:`fla_function`, built once per process and shape, or None
+    without a C compiler."""
+    built = codegen.build_functions(
+        {"kneeaan_fla": [fla_function(membership, horizon_steps)]},
+        {"kernel": "fla_horizon", "horizon_steps": horizon_steps}, KERNEL_FLAGS, cache_dir)
+    return None if built is None else built[0]["fla_horizon"]
+
+
 def _sigmoid(z: float) -> float:
     """1 / (1 + exp(−z)) without overflow."""
     if z >= 0.0:
@@ -187,6 +238,12 @@ class ModeDetector:
     membership : MembershipSettings
     horizon_steps : int
         Length N of the horizon arrays :meth:`evaluate_horizon` fills.
+    compiled : bool
+        Evaluate the horizon with the FLA generated to C (:func:`fla_function`, compiled
+        once and cached like the MPC): one foreign call instead of ~13 numpy calls, for the
+        control loop. Falls back to numpy when no C compiler is found.
+    cache_dir : path, optional
+        Library cache of the compiled kernel (default: the MPC's).
 
     Attributes
     ----------
@@ -195,7 +252,8 @@ class ModeDetector:
     """
 
     def __init__(self, p_a: float = 0.5, p_s: float = 1.0,
-                 membership: MembershipSettings = PAPER_MEMBERSHIP, horizon_steps: int = 1):
+                 membership: MembershipSettings = PAPER_MEMBERSHIP, horizon_steps: int = 1,
+                 *, compiled: bool = False, cache_dir: Path | str | None = None):
         _check_penalties(p_a, p_s)
         self.membership = membership
         self.horizon_steps = n = int(horizon_steps)
@@ -228,13 +286,29 @@ class ModeDetector:
         self._zeros_n = np.zeros(n)
         self.mu_a, self.mu_s = self._mu[0], self._mu[1]
         self.mode_weight = np.empty(n)
+        self._penalties = np.zeros(2)
         self.set_penalties(p_a, p_s)
+        self._kernel = None
+        if compiled:
+            self._kernel = _fla_kernel(membership, n, cache_dir)
+            if self._kernel is not None:
+                self._tau_in = np.zeros(n)
+                self._vel_in = np.zeros(n)
+                self._kernel_call = self._kernel.bind(
+                    [self._tau_in, self._vel_in, self._penalties],
+                    [self.mu_a, self.mu_s, self.mode_weight])
+
+    @property
+    def backend(self) -> str:
+        """``"compiled"`` (the generated C kernel) or ``"numpy"``: how the horizon is
+        evaluated."""
+        return "compiled" if self._kernel is not None else "numpy"
 
     def set_penalties(self, p_a: float, p_s: float) -> None:
         """Change pA and pS (e.g. a therapist's command during a session)."""
         _check_penalties(p_a, p_s)
         self.p_a, self.p_s = float(p_a), float(p_s)
-        self._penalties = np.array([self.p_a, self.p_s])
+        self._penalties[:] = (self.p_a, self.p_s)  # in place: a bound kernel reads it
 
     def evaluate(self, tau_h_hat: float, theta_dot_ref: float) -> tuple[float, float, float]:
         """Scalar FLA: ``(mu_a, mu_s, mode_weight)`` for one τ̂h (N·m) and θ̇r (rad/s)."""
@@ -260,6 +334,48 @@ class ModeDetector:
         theta_dot_ref : ndarray, shape (N,)
             θ̇r over the horizon, rad/s.
         """
+        if self._kernel is not None:
+            self._tau_in[:] = tau_h_hat
+            self._vel_in[:] = theta_dot_ref
+            self._kernel_call()
+            return self.mode_weight
+        return self._evaluate_numpy(tau_h_hat, theta_dot_ref)
+
+    def bind(self, tau_h_hat: np.ndarray, theta_dot_ref: np.ndarray,
+             mode_weight: np.ndarray | None = None) -> Callable[[], object]:
+        """A zero-argument callable evaluating the horizon FLA on these buffers.
+
+        The control loop binds its persistent horizon arrays once; each call then reads
+        them and writes :attr:`mu_a`, :attr:`mu_s` and ``mode_weight`` without any
+        argument conversion (compiled: one foreign call).
+
+        Parameters
+        ----------
+        tau_h_hat, theta_dot_ref : ndarray, shape (N,)
+            Contiguous float64 buffers the caller fills before each call, N·m and rad/s.
+        mode_weight : ndarray, shape (N,), optional
+            Where m goes (default :attr:`mode_weight`).
+        """
+        n = self.horizon_steps
+        for name, a in (("tau_h_hat", tau_h_hat), ("theta_dot_ref", theta_dot_ref),
+                        ("mode_weight", mode_weight)):
+            if a is not None and (a.shape != (n,) or a.dtype != np.float64
+                                  or not a.flags.c_contiguous):
+                raise ConfigError(f"FLA buffer {name!r} must be contiguous float64 of shape "
+                                  f"({n},), got {a.dtype} {a.shape}")
+        out = self.mode_weight if mode_weight is None else mode_weight
+        if self._kernel is not None:
+            return self._kernel.bind([tau_h_hat, theta_dot_ref, self._penalties],
+                                     [self.mu_a, self.mu_s, out])
+
+        def evaluate() -> None:
+            m = self._evaluate_numpy(tau_h_hat, theta_dot_ref)
+            if out is not m:
+                out[:] = m
+
+        return evaluate
+
+    def _evaluate_numpy(self, tau_h_hat: np.ndarray, theta_dot_ref: np.ndarray) -> np.ndarray:
         z = self._z
         # z = gain·x − offset per membership row (the inputs broadcast over their rows)
         np.multiply(tau_h_hat, self._gain_tau, out=self._z_tau)

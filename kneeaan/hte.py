@@ -15,11 +15,15 @@ Units: torque N·m, envelope mV, coefficients N·m/mV, times s.
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
 from typing import Literal
 
+import casadi as ca
 import numpy as np
 from pydantic import Field
 
+from kneeaan.compiled import codegen
 from kneeaan.config import FrozenModel
 from kneeaan.errors import DataError, check_option
 
@@ -246,6 +250,52 @@ class HorizonSettings(FrozenModel):
     clip_nm: float | None = Field(None, gt=0, description="prediction limit, N·m")
 
 
+#: Flags for the predictor kernel: IEEE semantics kept (NaN in gives NaN out).
+KERNEL_FLAGS = ("-O2", "-fPIC", "-shared")
+
+
+def predictor_function(horizon_steps: int, known: int, lead_ticks: int,
+                       slope_weights: np.ndarray | None, ramp_s: np.ndarray,
+                       cap: int) -> ca.Function:
+    """One :meth:`HorizonPredictor.update` as a casadi Function (generated to C for the loop).
+
+    ``hte_horizon(history[cap], now[3]) -> (history_next[cap], tau_h_hat[N])``: ``history``
+    holds the last ``cap`` estimates, oldest first; ``now = (τ̂h of this tick, lower clip,
+    upper clip)`` in N·m (±inf: no clip). ``slope_weights`` (1/s, over the newest estimates)
+    is None for the strategies that hold the newest estimate; ``ramp_s`` is the time each
+    unknown step lies beyond the newest estimate, s.
+    """
+    history = ca.SX.sym("history", cap)
+    now = ca.SX.sym("now", 3)
+    value, lo, hi = now[0], now[1], now[2]
+    nxt = ca.vertcat(history[1:], value)
+    steps = [nxt[cap - 1 - lead_ticks + j] for j in range(known)]
+    if known < horizon_steps:
+        if slope_weights is not None:
+            window = len(slope_weights)
+            slope = ca.dot(ca.DM(slope_weights), nxt[cap - window:])
+            steps += [ramp_s[j] * slope + value for j in range(horizon_steps - known)]
+        else:
+            steps += [value] * (horizon_steps - known)
+    tau = ca.vertcat(*steps)
+    tau = ca.if_else(tau < lo, lo, tau)
+    tau = ca.if_else(tau > hi, hi, tau)
+    return ca.Function("hte_horizon", [history, now], [nxt, tau], ["history", "now"],
+                       ["history_next", "tau_h_hat"])
+
+
+@functools.lru_cache(maxsize=16)
+def _predictor_kernel(horizon_steps: int, known: int, lead_ticks: int,
+                      slope_weights: tuple[float, ...] | None, ramp_s: tuple[float, ...],
+                      cap: int, cache_dir: Path | str | None):
+    fn = predictor_function(horizon_steps, known, lead_ticks,
+                            None if slope_weights is None else np.array(slope_weights),
+                            np.array(ramp_s), cap)
+    built = codegen.build_functions({"kneeaan_hte": [fn]}, {"kernel": "hte_horizon"},
+                                    KERNEL_FLAGS, cache_dir)
+    return None if built is None else built[0]["hte_horizon"]
+
+
 class HorizonPredictor:
     """τ̂h over the MPC horizon, one call per control tick, no allocation in steady state.
 
@@ -257,6 +307,12 @@ class HorizonPredictor:
     dt_s : float
         Control period, s.
     settings : HorizonSettings, optional
+    compiled : bool
+        Run each update as one call of :func:`predictor_function` generated to C (compiled
+        once and cached like the MPC) instead of ~6 numpy calls, for the control loop.
+        Falls back to numpy when no C compiler is found.
+    cache_dir : path, optional
+        Library cache of the compiled kernel (default: the MPC's).
 
     Attributes
     ----------
@@ -265,7 +321,8 @@ class HorizonPredictor:
     """
 
     def __init__(self, model: HteModel, horizon_steps: int, dt_s: float,
-                 settings: HorizonSettings | None = None):
+                 settings: HorizonSettings | None = None, *, compiled: bool = False,
+                 cache_dir: Path | str | None = None):
         self.settings = settings or HorizonSettings()
         check_option("strategy", self.settings.strategy, HORIZON_STRATEGIES)
         if int(horizon_steps) != horizon_steps or horizon_steps < 1:
@@ -300,6 +357,26 @@ class HorizonPredictor:
         self._clip = self.settings.clip_nm
         if self._clip is not None:
             self._clip_lo, self._clip_hi = np.float64(-self._clip), np.float64(self._clip)
+        self._kernel_calls = None
+        if compiled:
+            kernel = _predictor_kernel(
+                n, self._known, lead_ticks,
+                tuple(self._slope_w.tolist()) if self._extrapolates else None,
+                tuple(self._ramp.tolist()), cap, cache_dir)
+            if kernel is not None:
+                # double-buffered history: each call reads one buffer and writes the other
+                self._history = (np.zeros(cap), np.zeros(cap))
+                limit = np.inf if self._clip is None else self._clip
+                self._now = np.array([0.0, -limit, limit])
+                self._kernel_calls = tuple(
+                    kernel.bind([self._history[i], self._now],
+                                [self._history[1 - i], self.tau_h_hat]) for i in (0, 1))
+                self._parity = 0
+
+    @property
+    def backend(self) -> str:
+        """``"compiled"`` (the generated C kernel) or ``"numpy"``."""
+        return "numpy" if self._kernel_calls is None else "compiled"
 
     def reset(self) -> None:
         """Forget the history (e.g. after an EMG fault)."""
@@ -321,6 +398,15 @@ class HorizonPredictor:
             :attr:`tau_h_hat`, N·m; entry 0 is τ̂h for this tick.
         """
         value = self._b0 + self._a1 * envelope_now[0] + self._a2 * envelope_now[1]
+        if self._kernel_calls is not None:
+            history = self._history[self._parity]
+            if not self._primed:
+                history.fill(value)
+                self._primed = True
+            self._now[0] = value
+            self._kernel_calls[self._parity]()
+            self._parity = 1 - self._parity
+            return self.tau_h_hat
         cap, ring = self._cap, self._ring
         if not self._primed:
             ring.fill(value)

@@ -7,12 +7,19 @@ extension (θ̇r > 0), the second flexion.
 
 from __future__ import annotations
 
+import functools
 import math
+from pathlib import Path
 
+import casadi as ca
 import numpy as np
 from pydantic import Field
 
+from kneeaan.compiled import codegen
 from kneeaan.config import FrozenModel
+
+#: Flags for the reference kernel: IEEE semantics kept, plain -O2 suffices.
+KERNEL_FLAGS = ("-O2", "-fPIC", "-shared")
 
 
 class SinusoidReference(FrozenModel):
@@ -94,6 +101,36 @@ class HaltingSettings(FrozenModel):
     r_th: float = Field(0.5, ge=0.0, le=1.0, description="resistance threshold R_th")
 
 
+def reference_function(horizon_points: int, dt_s: float) -> ca.Function:
+    """The sinusoid over the horizon, halted or not, as a casadi Function (generated to C for
+    the control loop; the same operations as :meth:`HaltingReference.advance`).
+
+    ``reference_horizon(state[5]) -> (theta_ref[n], theta_dot_ref[n], theta_dot_fla[n])``
+    with ``state = (clock_s, ω rad/s, amplitude rad, offset rad, halted 0|1)``; sample j lies
+    ``j·dt_s`` after ``clock_s``.
+    """
+    n = int(horizon_points)
+    state = ca.SX.sym("state", 5)
+    clock, w, amplitude, offset, halted = (state[i] for i in range(5))
+    arg = (ca.DM(dt_s * np.arange(n)) + clock) * w - math.pi
+    theta_dot_fla = ca.sin(arg) * (-amplitude * w)
+    held = offset + amplitude * ca.cos(w * clock - math.pi)
+    theta_ref = ca.if_else(halted, ca.repmat(held, n, 1), ca.cos(arg) * amplitude + offset)
+    theta_dot_ref = ca.if_else(halted, ca.DM.zeros(n), theta_dot_fla)
+    return ca.Function("reference_horizon", [state], [theta_ref, theta_dot_ref, theta_dot_fla],
+                       ["state"], ["theta_ref", "theta_dot_ref", "theta_dot_fla"])
+
+
+@functools.lru_cache(maxsize=16)
+def _reference_kernel(n: int, dt_s: float, cache_dir: Path | str | None):
+    """The compiled :func:`reference_function`, built once per process and shape (a new
+    trial segment inside the loop only binds its buffers), or None without a compiler."""
+    built = codegen.build_functions({"kneeaan_reference": [reference_function(n, dt_s)]},
+                                    {"kernel": "reference_horizon", "points": n, "dt_s": dt_s},
+                                    KERNEL_FLAGS, cache_dir)
+    return None if built is None else built[0]["reference_horizon"]
+
+
 class HaltingReference:
     """The reference over the MPC horizon, halted while μS > R_th (paper Appendix).
 
@@ -113,6 +150,12 @@ class HaltingReference:
         Spacing of the horizon samples, s (the MPC interval).
     settings : HaltingSettings, optional
         Default: halting off (the reference follows its clock unconditionally).
+    compiled : bool
+        Fill the horizon with :func:`reference_function` generated to C (compiled once and
+        cached like the MPC): one foreign call instead of ~8 numpy calls, for the control
+        loop. Falls back to numpy when no C compiler is found.
+    cache_dir : path, optional
+        Library cache of the compiled kernel (default: the MPC's).
 
     Attributes
     ----------
@@ -126,7 +169,8 @@ class HaltingReference:
     """
 
     def __init__(self, reference: SinusoidReference, horizon_points: int, dt_s: float,
-                 settings: HaltingSettings | None = None):
+                 settings: HaltingSettings | None = None, *, compiled: bool = False,
+                 cache_dir: Path | str | None = None):
         self.reference = reference
         self.settings = settings or HaltingSettings()
         n = int(horizon_points)
@@ -143,7 +187,20 @@ class HaltingReference:
         self.theta_ref = np.empty(n)
         self.theta_dot_ref = np.empty(n)
         self.theta_dot_fla = np.empty(n)
+        self._kernel_call = None
+        kernel = _reference_kernel(n, float(dt_s), cache_dir) if compiled else None
+        if kernel is not None:
+            # state: clock, ω, amplitude, offset, halted (clock and halted set per tick)
+            self._state = np.array([0.0, self._w, reference.amplitude_rad,
+                                    reference.offset_rad, 0.0])
+            self._kernel_call = kernel.bind(
+                [self._state], [self.theta_ref, self.theta_dot_ref, self.theta_dot_fla])
         self.reset()
+
+    @property
+    def backend(self) -> str:
+        """``"compiled"`` (the generated C kernel) or ``"numpy"``."""
+        return "numpy" if self._kernel_call is None else "compiled"
 
     def reset(self, clock_s: float = 0.0) -> None:
         """Restart at ``clock_s`` on the reference's clock, not halted."""
@@ -173,6 +230,12 @@ class HaltingReference:
         return self.halted
 
     def _fill(self) -> None:
+        if self._kernel_call is not None:
+            state = self._state
+            state[0] = self.clock_s
+            state[4] = 1.0 if self.halted else 0.0
+            self._kernel_call()
+            return
         ref, w, arg = self.reference, self._w, self._arg
         np.add(self._offsets, self.clock_s, out=arg)
         np.multiply(arg, self._w_n, out=arg)

@@ -5,7 +5,8 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "kneeaan"
 
-CORE = {"model", "trajectory", "emg", "hte", "fla", "mpc", "units", "errors", "config"}
+CORE = {"model", "trajectory", "emg", "hte", "fla", "mpc", "compiled", "units", "errors",
+        "config"}
 FORBIDDEN_IN_CORE = {"kneeaan.storage", "kneeaan.hardware", "kneeaan.cli", "kneeaan.control",
                      "kneeaan.session", "kneeaan.calibration", "kneeaan.study",
                      "kneeaan.report", "typer", "rich", "h5py", "matplotlib"}

@@ -45,12 +45,15 @@ def test_vectorised_matches_equations_on_grid():
         np.testing.assert_allclose(g, e, rtol=0, atol=1e-12)
 
 
-def test_scalar_and_horizon_paths_match_equations_at_random_points():
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_scalar_and_horizon_paths_match_equations_at_random_points(compiled, mpc_cache_dir):
     rng = np.random.default_rng(0)
     tau = rng.uniform(-20, 20, 400)
     vel = rng.uniform(-2, 2, 400)
     for p_a, p_s in ((0.5, 1.0), (0.2, 0.7), (1.0, 0.0)):
-        det = ModeDetector(p_a, p_s, horizon_steps=400)
+        det = ModeDetector(p_a, p_s, horizon_steps=400, compiled=compiled,
+                           cache_dir=mpc_cache_dir)
+        assert det.backend == ("compiled" if compiled else "numpy")
         det.evaluate_horizon(tau, vel)
         for i in range(400):
             e = paper_fla(tau[i], vel[i], p_a, p_s)
@@ -156,3 +159,26 @@ def test_mu_a_monotone_in_cooperating_torque(vel, t1, t2):
     sign = 1.0 if vel >= 0 else -1.0
     assert float(assistance_mode(sign * hi, vel).mu_a) >= \
         float(assistance_mode(sign * lo, vel).mu_a) - 1e-12
+
+
+def test_compiled_kernel_bound_to_loop_buffers(mpc_cache_dir):
+    """The loop's path: a kernel bound once to persistent buffers follows their contents,
+    run-time penalty changes and NaN (kept, as numpy's clip keeps it)."""
+    n = 20
+    det = ModeDetector(0.5, 1.0, horizon_steps=n, compiled=True, cache_dir=mpc_cache_dir)
+    tau, vel, m_out = np.zeros(n), np.zeros(n), np.full(n, -1.0)
+    call = det.bind(tau, vel, m_out)
+    rng = np.random.default_rng(3)
+    for p_a, p_s in ((0.5, 1.0), (0.9, 0.3)):
+        det.set_penalties(p_a, p_s)
+        tau[:] = rng.uniform(-15, 15, n)
+        vel[:] = rng.uniform(-1.5, 1.5, n)
+        tau[5] = np.nan
+        call()
+        ref = assistance_mode(tau, vel, p_a=p_a, p_s=p_s)
+        np.testing.assert_allclose(det.mu_a, ref.mu_a, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(det.mu_s, ref.mu_s, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(m_out, ref.mode_weight, rtol=0, atol=1e-12)
+        assert np.isnan(m_out[5]) and np.isnan(det.mu_a[5])
+    with pytest.raises(ConfigError, match="contiguous float64"):
+        det.bind(np.zeros(n + 1), vel)

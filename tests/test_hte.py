@@ -137,18 +137,22 @@ def _estimates(n):
     return env, 100.0 * env[:, 0] - 50.0 * env[:, 1]
 
 
-def test_hold_repeats_the_newest_estimate():
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_hold_repeats_the_newest_estimate(compiled, mpc_cache_dir):
     env, est = _estimates(50)
-    pred = HorizonPredictor(_model(-0.06), 20, DT, HorizonSettings(strategy="hold"))
+    pred = HorizonPredictor(_model(-0.06), 20, DT, HorizonSettings(strategy="hold"),
+                            compiled=compiled, cache_dir=mpc_cache_dir)
     for i in range(50):
         out = pred.update(env[i])
         np.testing.assert_allclose(out, est[i], atol=1e-12)
 
 
-def test_lead_uses_the_estimates_made_for_each_step():
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_lead_uses_the_estimates_made_for_each_step(compiled, mpc_cache_dir):
     lead_ticks = 7
     env, est = _estimates(80)
-    pred = HorizonPredictor(_model(lead_ticks * DT), 20, DT, HorizonSettings(strategy="lead"))
+    pred = HorizonPredictor(_model(lead_ticks * DT), 20, DT, HorizonSettings(strategy="lead"),
+                            compiled=compiled, cache_dir=mpc_cache_dir)
     for i in range(80):
         out = pred.update(env[i])
         for j in range(20):
@@ -159,7 +163,8 @@ def test_lead_uses_the_estimates_made_for_each_step():
                 assert out[j] == pytest.approx(est[i], abs=1e-12)
 
 
-def test_compensation_is_exact_for_a_ramp():
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_compensation_is_exact_for_a_ramp(compiled, mpc_cache_dir):
     """Estimate lagging a linear torque by 70 ms: compensate recovers the present torque,
     extrapolate the whole future; hold is late by the lag."""
     slope = 40.0  # N·m/s
@@ -172,7 +177,8 @@ def test_compensation_is_exact_for_a_ramp():
     model = _model(-lag_s, a2=0.0)
     results = {}
     for strategy in ("hold", "compensate", "extrapolate"):
-        pred = HorizonPredictor(model, horizon, DT, HorizonSettings(strategy=strategy))
+        pred = HorizonPredictor(model, horizon, DT, HorizonSettings(strategy=strategy),
+                                compiled=compiled, cache_dir=mpc_cache_dir)
         for i in range(n):
             out = pred.update(env[i])
         results[strategy] = out.copy()
@@ -182,8 +188,10 @@ def test_compensation_is_exact_for_a_ramp():
     np.testing.assert_allclose(results["hold"], tau_true(t[-1] - lag_s), atol=1e-9)
 
 
-def test_clip_and_reset():
-    pred = HorizonPredictor(_model(0.0), 5, DT, HorizonSettings(clip_nm=3.0))
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_clip_and_reset(compiled, mpc_cache_dir):
+    pred = HorizonPredictor(_model(0.0), 5, DT, HorizonSettings(clip_nm=3.0),
+                            compiled=compiled, cache_dir=mpc_cache_dir)
     assert (pred.update([1.0, 0.0]) == 3.0).all()
     pred.reset()
     assert (pred.tau_h_hat == 0).all()
@@ -202,9 +210,11 @@ def test_predictor_validation():
         HorizonPredictor(_model(0.0), 5, -1.0)
 
 
-def test_update_reuses_its_buffer_and_does_not_allocate():
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_update_reuses_its_buffer_and_does_not_allocate(compiled, mpc_cache_dir):
     env, _ = _estimates(3000)
-    pred = HorizonPredictor(_model(-0.06), 100, DT, HorizonSettings(strategy="extrapolate"))
+    pred = HorizonPredictor(_model(-0.06), 100, DT, HorizonSettings(strategy="extrapolate"),
+                            compiled=compiled, cache_dir=mpc_cache_dir)
     first = pred.update(env[0])
     for i in range(1, 100):
         assert pred.update(env[i]) is first
@@ -305,3 +315,23 @@ def test_hte_on_simulated_emg():
     assert err["compensate"].mean() < 0.98 * err["hold"].mean()
     assert err["compensate"][0] < err["hold"][0]
     assert err["extrapolate"][-1] > err["compensate"][-1]  # straight lines overshoot far out
+
+
+@pytest.mark.parametrize("lead_s", [-0.066, 0.0, 0.03])
+def test_compiled_predictor_equals_numpy(lead_s, mpc_cache_dir):
+    """Every strategy, with and without a clip and across a reset: the generated kernel
+    gives the numpy path's horizon (to summation order)."""
+    env, _ = _estimates(600)
+    for strategy in ("hold", "lead", "extrapolate", "compensate"):
+        for clip in (None, 2.0):
+            settings = HorizonSettings(strategy=strategy, clip_nm=clip)
+            ref = HorizonPredictor(_model(lead_s), 96, DT, settings)
+            fast = HorizonPredictor(_model(lead_s), 96, DT, settings, compiled=True,
+                                    cache_dir=mpc_cache_dir)
+            assert fast.backend == "compiled" and ref.backend == "numpy"
+            for i in range(600):
+                if i == 300:
+                    ref.reset()
+                    fast.reset()
+                np.testing.assert_allclose(fast.update(env[i]), ref.update(env[i]),
+                                           rtol=0, atol=1e-10)

@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from kneeaan.compiled import codegen
 from kneeaan.model import KneeParams
-from kneeaan.mpc import MpcSettings, MpcSolver, MpcStatus, ReferenceSolver, codegen
+from kneeaan.mpc import MpcSettings, MpcSolver, MpcStatus, ReferenceSolver
 from kneeaan.mpc.ocp import OcpStructure, build_ocp, constants_vector, initial_guess, param_layout
 from kneeaan.mpc.sqp import (
     INFO_DUAL_RATIO,

@@ -2,13 +2,15 @@
 
 import math
 import time
+from dataclasses import asdict
 
 import numpy as np
 import pytest
 
+from kneeaan.compiled import codegen
 from kneeaan.errors import ConfigError
 from kneeaan.model import KneeParams
-from kneeaan.mpc import MpcSettings, MpcSolver, MpcStatus, ReferenceSolver, codegen
+from kneeaan.mpc import MpcSettings, MpcSolver, MpcStatus, ReferenceSolver
 from kneeaan.mpc.ocp import OcpStructure, build_ocp
 from kneeaan.trajectory import SinusoidReference
 
@@ -151,9 +153,10 @@ def test_second_build_loads_the_cached_library_fast(mpc_solver, mpc_cache_dir):
     assert time.perf_counter() - t0 < 1.0
     assert second.library == first.library and second.backend == "compiled"
     # a different structure has a different key
-    other = codegen.cache_key("x", OcpStructure.from_settings(RTI.model_copy(
-        update={"intervals": 10})), "cc", ("-O2",))
-    assert other != codegen.cache_key("x", OcpStructure.from_settings(RTI), "cc", ("-O2",))
+    other = codegen.cache_key("x", asdict(OcpStructure.from_settings(RTI.model_copy(
+        update={"intervals": 10}))), "cc", ("-O2",))
+    assert other != codegen.cache_key("x", asdict(OcpStructure.from_settings(RTI)), "cc",
+                                      ("-O2",))
 
 
 def test_interpreted_fallback_warns_and_agrees(monkeypatch, converged):

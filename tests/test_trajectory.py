@@ -33,9 +33,11 @@ def test_horizon_samples_the_reference():
     np.testing.assert_allclose(theta_dot, ref.theta_dot(t))
 
 
-def test_unhalted_reference_follows_its_clock():
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_unhalted_reference_follows_its_clock(compiled, mpc_cache_dir):
     ref = SinusoidReference()
-    gen = HaltingReference(ref, 21, 0.01, HaltingSettings(enabled=True, r_th=0.5))
+    gen = HaltingReference(ref, 21, 0.01, HaltingSettings(enabled=True, r_th=0.5),
+                           compiled=compiled, cache_dir=mpc_cache_dir)
     for _ in range(700):
         assert not gen.advance(DT, 0.2)
     t = gen.clock_s + 0.01 * np.arange(21)
@@ -51,9 +53,11 @@ def _mu_s_schedule(k):
     return 0.9 if 500 <= k < 800 else 0.1
 
 
-def test_halting_freezes_and_resumes_without_a_jump():
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_halting_freezes_and_resumes_without_a_jump(compiled, mpc_cache_dir):
     ref = SinusoidReference()
-    gen = HaltingReference(ref, 21, 0.01, HaltingSettings(enabled=True, r_th=0.5))
+    gen = HaltingReference(ref, 21, 0.01, HaltingSettings(enabled=True, r_th=0.5),
+                           compiled=compiled, cache_dir=mpc_cache_dir)
     thetas, halted = [], []
     for k in range(1500):
         halted.append(gen.advance(DT, _mu_s_schedule(k)))
@@ -92,12 +96,14 @@ def test_wall_clock_formula_would_jump():
     assert max(jumps) > 0.2  # ours: ≤ 0.0016 rad per tick (test above)
 
 
-def test_threshold_is_strict_and_disabled_never_halts():
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_threshold_is_strict_and_disabled_never_halts(compiled, mpc_cache_dir):
     ref = SinusoidReference()
-    gen = HaltingReference(ref, 5, 0.01, HaltingSettings(enabled=True, r_th=0.5))
+    gen = HaltingReference(ref, 5, 0.01, HaltingSettings(enabled=True, r_th=0.5),
+                           compiled=compiled, cache_dir=mpc_cache_dir)
     assert not gen.advance(DT, 0.5)  # μS ≤ R_th continues (the Appendix)
     assert gen.advance(DT, 0.5000001)
-    off = HaltingReference(ref, 5, 0.01)
+    off = HaltingReference(ref, 5, 0.01, compiled=compiled, cache_dir=mpc_cache_dir)
     for _ in range(10):
         assert not off.advance(DT, 1.0)
     assert off.clock_s == pytest.approx(10 * DT)

@@ -293,17 +293,17 @@ class ControlLaw:
         self._hte_index = np.rint(self._offsets[:n] / tick_s).astype(np.intp)
         self._predictor = (
             HorizonPredictor(cfg.hte, int(self._hte_index[-1]) + 1, tick_s,
-                             HorizonSettings(strategy=cfg.horizon_prediction))
+                             HorizonSettings(strategy=cfg.horizon_prediction), compiled=True)
             if cfg.hte is not None else None
         )
-        self._fla = ModeDetector(cfg.p_a, cfg.p_s, horizon_steps=n)
+        self._fla = ModeDetector(cfg.p_a, cfg.p_s, horizon_steps=n, compiled=True)
         self._safety = SafetySupervisor(cfg.safety, cfg.soft_start_s,
                                         emg_rate_hz=cfg.emg_rate_hz,
                                         n_emg_channels=cfg.n_emg_channels)
         self._faults = cfg.faults
         self._events: list[tuple[float, str, str]] = []
-        self._href = HaltingReference(cfg.reference, n + 1, self._interval_s,
-                                      self._halting_settings())
+        self._set_href(HaltingReference(cfg.reference, n + 1, self._interval_s,
+                                        self._halting_settings(), compiled=True))
         self._started = False
         self._t_last = 0.0
         self._mu_s_last = 0.0
@@ -409,11 +409,18 @@ class ControlLaw:
             self._plan_t = feedback.t_s
             self._have_plan = True
 
+    def _set_href(self, href: HaltingReference) -> None:
+        """Use ``href`` from now on; the FLA is bound to its velocity buffer and writes m
+        straight into the MPC's mode-weight horizon."""
+        self._href = href
+        self._fla_horizon = self._fla.bind(self._tau_h_h, href.theta_dot_fla[:self._n],
+                                           self._mode_weight_h)
+
     def set_reference(self, reference: SinusoidReference, t_start_s: float) -> None:
         """Switch to a new reference (a new trial segment) whose clock starts at ``t_start_s``
         on the session clock (the next tick advances it by one period)."""
-        self._href = HaltingReference(reference, self._n + 1, self._interval_s,
-                                      self._halting_settings())
+        self._set_href(HaltingReference(reference, self._n + 1, self._interval_s,
+                                        self._halting_settings(), compiled=True))
         self._href.reset(self._t_last - t_start_s)
         self._event(t_start_s, "reference",
                     f"reference offset={reference.offset_rad:g} rad amplitude="
@@ -540,16 +547,14 @@ class ControlLaw:
 
         # 4. FLA → μA, μS, m over the horizon (fed the velocity the reference would have had)
         if hte_on:
+            self._fla_horizon()  # μA, μS over the horizon; m into _mode_weight_h
             fla = self._fla
-            fla.evaluate_horizon(self._tau_h_h, href.theta_dot_fla[:self._n])
             mu_a = float(fla.mu_a[0])
             mu_s = float(fla.mu_s[0])
         else:
             mu_a = mu_s = 0.0
         if self.mode == "aan":
-            if hte_on:
-                self._mode_weight_h[:] = self._fla.mode_weight
-            else:
+            if not hte_on:
                 self._mode_weight_h.fill(1.0)
             rise = cfg.mode_weight_rise_per_s
             if rise is not None:

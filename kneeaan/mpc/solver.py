@@ -1,8 +1,8 @@
 """The real-time MPC: build once (compiled and cached), then a cheap ``step`` per tick.
 
 ``MpcSolver.build(settings, params)`` generates the SQP steps of ``kneeaan.mpc.sqp`` to C
-(one library), compiles and caches it (``kneeaan.mpc.codegen``) and binds it with ctypes
-(``kneeaan.mpc.binding``); without a C compiler it falls back, with a warning, to the
+(one library), compiles and caches it (``kneeaan.compiled.codegen``) and binds it with ctypes
+(``kneeaan.compiled.binding``); without a C compiler it falls back, with a warning, to the
 interpreted casadi Functions (same numbers, ~100× slower). ``step`` warm-starts from the
 previous primal solution shifted by one control period and its multipliers as they are
 (``kneeaan.mpc.sqp``); the first step after ``build``/``reset``, and the step after
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import asdict
 from enum import StrEnum
 from pathlib import Path
 from time import perf_counter
@@ -29,10 +30,10 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
+from kneeaan.compiled import codegen
+from kneeaan.compiled.binding import CompiledFunction
 from kneeaan.errors import SolverError
 from kneeaan.model import KneeParams
-from kneeaan.mpc import codegen
-from kneeaan.mpc.binding import CompiledFunction
 from kneeaan.mpc.ocp import (
     STAGE,
     OcpStructure,
@@ -242,8 +243,9 @@ class MpcSolver:
         """
         structure = OcpStructure.from_settings(settings)
         functions = _functions(settings)
-        compiler = codegen.find_compiler()
-        if compiler is None:
+        built = codegen.build_functions(functions, asdict(structure),
+                                        tuple(settings.compile_flags), cache_dir)
+        if built is None:
             warnings.warn(
                 "kneeaan.mpc: no C compiler found ($CC, cc, gcc, clang); using the "
                 "interpreted casadi solver, about 100x slower than the compiled one and "
@@ -251,18 +253,9 @@ class MpcSolver:
             engine = _InterpretedEngine({f.name(): f for group in functions.values()
                                          for f in group})
             return cls(settings, params, engine)
-        flags = tuple(settings.compile_flags)
-        sources = []
-        for name, group in functions.items():
-            source = codegen.generate_source(group, name)
-            sources.append(codegen.LibrarySource(
-                source, name, codegen.cache_key(source, structure, compiler, flags)))
-        directory = Path(cache_dir) if cache_dir is not None else codegen.default_cache_dir()
-        paths = codegen.compile_libraries(sources, directory, compiler, flags)
-        engine = _CompiledEngine({
-            f.name(): CompiledFunction(path, f.name(), lib.name)
-            for lib, path in zip(sources, paths, strict=True) for f in functions[lib.name]})
-        return cls(settings, params, engine, libraries=tuple(paths))
+        compiled, paths = built
+        engine = _CompiledEngine(compiled)
+        return cls(settings, params, engine, libraries=paths)
 
     @property
     def backend(self) -> str:

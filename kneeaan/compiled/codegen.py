@@ -1,11 +1,12 @@
-"""Generate C for the SQP steps, compile it with the system C compiler, cache the libraries.
+"""Generate C for casadi Functions, compile it with the system C compiler, cache the libraries.
 
 Each library is one generated C file holding several casadi Functions; missing libraries
-are compiled concurrently (one compiler process each).
+are compiled concurrently (one compiler process each). The MPC's SQP steps and the loop's
+small kernels (the FLA over the horizon) are built this way.
 
-The cache key hashes the generated C source (which is the problem's structure), the
-structure's description, the casadi version, the compiler's identity and flags and, for
-``-march=native``, the CPU model. Libraries live in ``$KNEEAAN_CACHE_DIR``, else
+The cache key hashes the generated C source (which is the problem's structure), a
+description of what it computes, the casadi version, the compiler's identity and flags and,
+for ``-march=native``, the CPU model. Libraries live in ``$KNEEAAN_CACHE_DIR``, else
 ``~/.cache/kneeaan/mpc``; a build goes to a temporary file that is renamed into place, so a
 concurrent or interrupted build never leaves a half-written library behind.
 """
@@ -19,14 +20,13 @@ import platform
 import shutil
 import subprocess
 import tempfile
-from dataclasses import asdict
 from pathlib import Path
 from typing import NamedTuple
 
 import casadi as ca
 
+from kneeaan.compiled.binding import CompiledFunction
 from kneeaan.errors import SolverError
-from kneeaan.mpc.ocp import OcpStructure
 
 CACHE_ENV = "KNEEAAN_CACHE_DIR"
 
@@ -73,11 +73,12 @@ def generate_source(functions: list[ca.Function], name: str) -> str:
     return generator.dump()
 
 
-def cache_key(source: str, structure: OcpStructure, compiler: str,
+def cache_key(source: str, description: dict, compiler: str,
               flags: tuple[str, ...]) -> str:
-    """Hex digest identifying one compiled library."""
+    """Hex digest identifying one compiled library (``description``: JSON-able data naming
+    what the library computes, e.g. the MPC's problem structure)."""
     description = {
-        "structure": asdict(structure),
+        "structure": description,
         "casadi": ca.__version__,
         "compiler": _compiler_identity(compiler),
         "flags": list(flags),
@@ -128,8 +129,50 @@ def compile_libraries(libraries: list[LibrarySource], cache_dir: Path, compiler:
             if proc.returncode != 0:
                 failures.append(f"{' '.join(cmd)}: {stderr.strip()}")
         if failures:
-            raise SolverError("compiling the MPC solver failed (" + "; ".join(failures) + ")")
+            raise SolverError("compiling generated C failed (" + "; ".join(failures) + ")")
         for lib, target, so_tmp, _, _ in jobs:
             os.replace(so_tmp, target)  # atomic on one filesystem
             (cache_dir / f"{lib.name}_{lib.key}.c").write_text(lib.source)
     return targets
+
+
+def build_functions(groups: dict[str, list[ca.Function]], description: dict,
+                    flags: tuple[str, ...], cache_dir: Path | str | None = None
+                    ) -> tuple[dict[str, CompiledFunction], tuple[Path, ...]] | None:
+    """Compile (or load from the cache) each group of Functions as one library.
+
+    Parameters
+    ----------
+    groups : dict
+        Library name → the casadi Functions it holds.
+    description : dict
+        JSON-able description of what is computed (part of the cache key).
+    flags : tuple of str
+        Compiler flags (must build a shared library: ``-shared -fPIC``).
+    cache_dir : path, optional
+        Library cache (default :func:`default_cache_dir`).
+
+    Returns
+    -------
+    (functions, libraries) or None
+        Every Function by name, bound to its library, and the library paths; None when no
+        C compiler is found (the caller falls back to interpreted evaluation).
+
+    Raises
+    ------
+    SolverError
+        If the compiler fails.
+    """
+    compiler = find_compiler()
+    if compiler is None:
+        return None
+    sources = []
+    for name, group in groups.items():
+        source = generate_source(group, name)
+        sources.append(LibrarySource(source, name,
+                                     cache_key(source, description, compiler, flags)))
+    directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    paths = compile_libraries(sources, directory, compiler, flags)
+    functions = {f.name(): CompiledFunction(path, f.name(), lib.name)
+                 for lib, path in zip(sources, paths, strict=True) for f in groups[lib.name]}
+    return functions, tuple(paths)

@@ -1,0 +1,2 @@
+"""casadi Functions generated to C, compiled with the system compiler, cached on disk and
+called through raw ctypes with preallocated buffers (the MPC's SQP step, the FLA kernel)."""
