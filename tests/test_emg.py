@@ -341,3 +341,96 @@ def test_real_emg_envelope_behaves():
         hi = force > np.percentile(force, 75)
         lo = force < np.percentile(force, 10)
         assert env[hi, 0].mean() > 1.5 * env[lo, 0].mean(), subject
+
+
+# ---------------------------------------------------------------- monitor == check_window
+
+
+def _reference_stats(window, fs, settings):
+    """ptp, clipped fraction and mains fraction of a finite (n, n_ch) window, by definition."""
+    n = window.shape[0]
+    phasor = np.exp(2j * np.pi * settings.mains_hz / fs * np.arange(n))
+    out = []
+    for x in window.T:
+        peak = np.abs(x).max()
+        if settings.saturation_mv is not None:
+            clipped = np.mean(np.abs(x) >= 0.999 * settings.saturation_mv)
+        elif peak < settings.saturation_crest * np.sqrt(np.mean(x * x)) \
+                and peak >= settings.saturation_min_mv:
+            clipped = np.mean(np.abs(x) >= 0.999 * peak)
+        else:
+            clipped = 0.0
+        var = np.var(x)
+        amp2 = (2 / n) ** 2 * abs(np.sum((x - x.mean()) * phasor)) ** 2
+        mains = 0.5 * amp2 / var if var > 1e-10 * np.mean(x * x) else 0.0
+        out.append((np.ptp(x), clipped, mains))
+    return out
+
+
+def _scenario(name, rng):
+    """(raw (n, 2) mV, settings, fault bits the scenario must produce) of one scenario."""
+    n = int(1.2 * FS)
+    raw = _emg_like(n, rng)
+    t = np.arange(n) / FS
+    late = t >= 0.5
+    settings = SignalCheckSettings(check_interval_s=1 / FS)  # a pass on every update
+    if name == "mains":
+        raw[late, 0] += 1.0 * np.sin(2 * np.pi * 50 * t[late] + 0.3)
+        expect = SignalFault.MAINS
+    elif name == "flat":
+        raw[late, 1] = 0.013
+        expect = SignalFault.FLAT
+    elif name == "clip-unknown-range":
+        raw[:, 0] *= 20.0
+        level = 0.4 * np.abs(raw[:, 0]).max()
+        raw[late, 0] = np.clip(raw[late, 0], -level, level)
+        expect = SignalFault.SATURATED
+    elif name == "clip-known-range":
+        rail = 0.5 * np.abs(raw).max()
+        settings = SignalCheckSettings(check_interval_s=1 / FS, saturation_mv=rail)
+        raw[late, 0] = np.clip(raw[late, 0], -rail, rail)
+        raw[t >= 0.8, 1] = rail  # stuck at the range: saturated, not flat
+        expect = SignalFault.SATURATED
+    else:  # non-finite
+        raw[int(0.6 * FS), 0] = np.nan
+        raw[int(0.7 * FS), 1] = -np.inf
+        expect = SignalFault.NONFINITE
+    return raw, settings, expect
+
+
+@pytest.mark.parametrize("seed, name", list(enumerate(["mains", "flat", "clip-unknown-range",
+                                                 "clip-known-range", "nonfinite"], start=20)))
+def test_monitor_statistics_equal_check_window_for_random_chunkings(seed, name):
+    rng = np.random.default_rng(seed)
+    raw, settings, expect = _scenario(name, rng)
+    mon = SignalMonitor(FS, 2, settings)
+    n = mon._n
+    seen = SignalFault.NONE
+    b = 0
+    compared = 0
+    while b < raw.shape[0]:
+        a, b = b, min(raw.shape[0], b + int(rng.integers(0, 10)))
+        status = mon.update(raw[a:b], b / FS)
+        if b < n or a == b:
+            continue
+        seen |= SignalFault(status)
+        window = raw[b - n:b]
+        offline = check_window(window, FS, settings)
+        zeroed = check_window(np.where(np.isfinite(window), window, 0.0), FS, settings)
+        reference = _reference_stats(np.where(np.isfinite(window), window, 0.0), FS, settings)
+        verdict = mon.verdict()
+        assert verdict.faults == SignalFault(status)
+        for ch in range(2):
+            got, off, zero = verdict.channels[ch], offline.channels[ch], zeroed.channels[ch]
+            if off.faults & SignalFault.NONFINITE:  # latched, over the window's other bits
+                assert got.faults == SignalFault.NONFINITE | zero.faults, (b, ch)
+            else:
+                assert got.faults == off.faults, (b, ch)
+            # the statistics are those of the window with non-finite samples set to 0
+            values = (got.ptp_mv, got.saturated_fraction, got.mains_fraction)
+            assert values == pytest.approx((zero.ptp_mv, zero.saturated_fraction,
+                                            zero.mains_fraction), rel=1e-9, abs=1e-12)
+            assert values == pytest.approx(reference[ch], rel=1e-9, abs=1e-12), (b, ch)
+        compared += 1
+    assert compared > 100
+    assert seen & expect, (name, seen)

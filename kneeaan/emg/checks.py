@@ -135,63 +135,100 @@ class SignalVerdict:
         return not (self.faults & HTE_BLOCKING)
 
 
-def _window_stats(x: np.ndarray, settings: SignalCheckSettings,
-                  basis: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, ...]:
+class _Basis:
+    """Precomputed mains basis of a window of ``n`` samples.
+
+    Attributes
+    ----------
+    matrix : ndarray, shape (n, 3) or (n, 1)
+        Columns: ones, and (with the mains check on) cos and sin at the mains frequency
+        over the window's sample index; ``window @ matrix`` gives each channel's sum, mV,
+        and its two mains projections, mV, in one call.
+    sum_cos, sum_sin : float
+        Sums of the cos and sin columns (to remove the window mean from the projections).
+    mains : bool
+        Whether the mains check is on.
+    """
+
+    def __init__(self, n: int, fs_hz: float, mains_hz: float | None):
+        self.mains = mains_hz is not None and mains_hz < fs_hz / 2
+        columns = [np.ones(n)]
+        if self.mains:
+            phase = 2 * math.pi * mains_hz / fs_hz * np.arange(n)
+            columns += [np.cos(phase), np.sin(phase)]
+        self.matrix = np.ascontiguousarray(np.column_stack(columns))
+        self.sum_cos, self.sum_sin = (
+            (float(columns[1].sum()), float(columns[2].sum())) if self.mains else (0.0, 0.0))
+
+
+#: Relative variance floor of the mains fraction (rounding of ``E[x²] − E[x]²``).
+_VAR_FLOOR = 1e-10
+
+
+def _window_stats(x: np.ndarray, settings: SignalCheckSettings, basis: _Basis
+                  ) -> tuple[list[float], list[float], list[float]]:
     """Per-channel peak-to-peak, clipped fraction and mains fraction of a finite window.
 
-    ``x`` is channel-major, shape (n_channels, n_samples): each channel's samples are
-    contiguous, so every reduction runs along a contiguous row (a reduction over axis 0 of
-    a time-major (n, 2) window costs ~8x more).
+    Parameters
+    ----------
+    x : ndarray, shape (n_channels, n_samples)
+        Finite raw EMG, mV, channel-major (each channel's samples contiguous, so every
+        reduction runs along a contiguous row).
+    settings : SignalCheckSettings
+    basis : _Basis
+        Built for ``n_samples``.
+
+    Returns
+    -------
+    ptp_mv, clipped_fraction, mains_fraction : list of float
+        One value per channel (mains fraction NaN when the check is off).
+
+    Notes
+    -----
+    Four numpy calls in the common path (max, min, sum of squares, one product with the
+    basis), then scalar arithmetic on Python floats: the cost in the control loop is call
+    overhead, not the 2 × 512 samples. The clipped samples are only counted when some
+    sample can be clipped: with a known range when the window's largest ``|x|`` reaches it,
+    without one when the crest-factor rule finds a plateau.
     """
-    n, n_ch = x.shape[1], x.shape[0]
-    x_max = x.max(axis=1)
-    x_min = x.min(axis=1)
-    ptp = x_max - x_min
-    sum_sq_ch = np.einsum("ij,ij->i", x, x).tolist()  # Python floats for the scalar tail
+    n = x.shape[1]
+    hi_ch = x.max(axis=1).tolist()
+    lo_ch = x.min(axis=1).tolist()
+    sum_sq_ch = np.einsum("ij,ij->i", x, x).tolist()
+    projections = (x @ basis.matrix).tolist()  # per channel: sum, cos and sin projections
     sat_mv = settings.saturation_mv
-    if sat_mv is not None:
-        clipped = np.count_nonzero(np.abs(x) >= 0.999 * sat_mv, axis=1) / n
-    else:
-        clipped_ch = [0.0] * n_ch
-        for ch, (hi, lo, sq) in enumerate(zip(x_max.tolist(), x_min.tolist(), sum_sq_ch,
-                                              strict=True)):
-            peak = max(hi, -lo)  # max |x|
-            rms = math.sqrt(sq / n)
-            # a natural crest factor means the plateau is quantisation, not clipping: the
-            # clipped count is only taken on a channel with a real plateau
-            if peak < settings.saturation_crest * rms and peak >= settings.saturation_min_mv:
-                clipped_ch[ch] = np.count_nonzero(np.abs(x[ch]) >= 0.999 * peak) / n
-        clipped = np.array(clipped_ch)
-    if basis is None:
-        mains = np.full(n_ch, np.nan)
-    else:
-        rows, sums = basis
-        sum_c, sum_s = sums.tolist()
-        mains_ch = []
-        projections = (x @ rows.T).tolist()  # per channel: cos and sin projection
-        for sx, sq, (proj_c, proj_s) in zip(x.sum(axis=1).tolist(), sum_sq_ch, projections,
-                                             strict=True):
-            mean = sx / n
-            var = sq / n - mean * mean
-            if var > 0:
-                pc = proj_c - sum_c * mean
-                ps = proj_s - sum_s * mean
-                amp2 = (2.0 / n) ** 2 * (pc * pc + ps * ps)  # squared mains amplitude, mV²
-                mains_ch.append(0.5 * amp2 / var)
-            else:
-                mains_ch.append(0.0)
-        mains = np.array(mains_ch)
+    crest, min_mv = settings.saturation_crest, settings.saturation_min_mv
+    sum_c, sum_s, scale = basis.sum_cos, basis.sum_sin, 0.5 * (2.0 / n) ** 2
+    ptp, clipped, mains = [], [], []
+    for ch, (hi, lo, sq, proj) in enumerate(zip(hi_ch, lo_ch, sum_sq_ch, projections,
+                                                strict=True)):
+        ptp.append(hi - lo)
+        peak = max(hi, -lo)  # max |x|
+        level = None
+        if sat_mv is not None:
+            if peak >= 0.999 * sat_mv:  # otherwise no sample reaches the range
+                level = 0.999 * sat_mv
+        # a natural crest factor means the plateau is quantisation, not clipping: the
+        # clipped count is only taken on a channel with a real plateau
+        elif peak < crest * math.sqrt(sq / n) and peak >= min_mv:
+            level = 0.999 * peak
+        clipped.append(0.0 if level is None else
+                       np.count_nonzero(np.abs(x[ch]) >= level) / n)
+        if not basis.mains:
+            mains.append(math.nan)
+            continue
+        mean_sq = sq / n
+        mean = proj[0] / n
+        var = mean_sq - mean * mean
+        # a variance at the rounding level of the mean square (a constant channel) is 0:
+        # the fraction would be rounding noise over rounding noise
+        if var > _VAR_FLOOR * mean_sq:
+            pc = proj[1] - sum_c * mean
+            ps = proj[2] - sum_s * mean
+            mains.append(scale * (pc * pc + ps * ps) / var)  # ½·(mains amplitude)² / var
+        else:
+            mains.append(0.0)
     return ptp, clipped, mains
-
-
-def _mains_basis(n: int, fs_hz: float, mains_hz: float | None
-                 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Rows cos, sin at the mains frequency over ``n`` samples, and their sums."""
-    if mains_hz is None or mains_hz >= fs_hz / 2:
-        return None
-    phase = 2 * math.pi * mains_hz / fs_hz * np.arange(n)
-    rows = np.vstack([np.cos(phase), np.sin(phase)])
-    return rows, rows.sum(axis=1)
 
 
 _NONFINITE, _FLAT, _SATURATED, _MAINS, _STALE = (
@@ -199,14 +236,13 @@ _NONFINITE, _FLAT, _SATURATED, _MAINS, _STALE = (
     int(SignalFault.MAINS), int(SignalFault.STALE))
 
 
-def _faults(ptp, clipped, mains, settings: SignalCheckSettings) -> list[int]:
-    """Fault bits (int) per channel from the window statistics."""
+def _faults(ptp: list[float], clipped: list[float], mains: list[float],
+            settings: SignalCheckSettings) -> list[int]:
+    """Fault bits (int) per channel from the window statistics (Python floats)."""
     flat_mv, range_known = settings.flat_ptp_mv, settings.saturation_mv is not None
     saturated, mains_limit = settings.saturation_fraction, settings.mains_fraction
     out = []
-    # Python floats: comparing numpy scalars costs several µs per window in the loop
-    for p, c, m in zip(np.asarray(ptp).tolist(), np.asarray(clipped).tolist(),
-                       np.asarray(mains).tolist(), strict=True):
+    for p, c, m in zip(ptp, clipped, mains, strict=True):
         f = 0
         if p < flat_mv:
             # stuck at the amplifier's range (all samples clipped) is saturation
@@ -243,8 +279,8 @@ def check_window(raw, fs_hz: float, settings: SignalCheckSettings | None = None
         raise DataError(f"EMG window must be (n_samples >= 2, n_channels), got {x.shape}")
     finite = np.isfinite(x).all(axis=0)
     clean = np.where(np.isfinite(x), x, 0.0)
-    ptp, clipped, mains = _window_stats(clean.T.copy(), settings,
-                                        _mains_basis(x.shape[0], fs_hz, settings.mains_hz))
+    ptp, clipped, mains = _window_stats(np.ascontiguousarray(clean.T), settings,
+                                        _Basis(x.shape[0], fs_hz, settings.mains_hz))
     faults = _faults(ptp, clipped, mains, settings)
     verdicts = []
     for ch, f in enumerate(faults):
@@ -252,8 +288,7 @@ def check_window(raw, fs_hz: float, settings: SignalCheckSettings | None = None
             verdicts.append(ChannelVerdict(ch, SignalFault.NONFINITE, math.nan, math.nan,
                                            math.nan))
         else:
-            verdicts.append(ChannelVerdict(ch, SignalFault(f), float(ptp[ch]), float(clipped[ch]),
-                                           float(mains[ch])))
+            verdicts.append(ChannelVerdict(ch, SignalFault(f), ptp[ch], clipped[ch], mains[ch]))
     return SignalVerdict(tuple(verdicts))
 
 
@@ -273,7 +308,13 @@ class SignalMonitor:
     contiguous slice per channel in time order. Non-finite samples and staleness are judged
     on every :meth:`update`; flat, saturation and mains every ``check_interval_s`` once the
     window is full (before that those bits stay clear). A non-finite sample latches
-    ``NONFINITE`` on its channel until it has left the window.
+    ``NONFINITE`` on its channel until it has left the window; meanwhile the channel's
+    window statistics are those of the window with that sample set to 0.
+
+    Cost: a tick without the window pass is a finite check on the chunk as Python floats
+    and one ring write; the pass is four numpy calls on the (n_channels, n) window plus
+    scalar arithmetic (see :func:`_window_stats`), so that the ticks that run it are not
+    much slower than the others when caches are cold.
     """
 
     def __init__(self, fs_hz: float, n_channels: int = 2,
@@ -289,14 +330,15 @@ class SignalMonitor:
         self._count = 0  # samples held (saturates at the window length)
         self._since_check = 0
         self._check_every = max(1, int(round(self.settings.check_interval_s * self.fs_hz)))
-        self._basis = _mains_basis(self._n, self.fs_hz, self.settings.mains_hz)
+        self._basis = _Basis(self._n, self.fs_hz, self.settings.mains_hz)
         self._last_nonfinite = [-1] * self.n_channels  # sample index (Python ints: per tick)
         self._stale_after_s = self.settings.stale_after_s
         self._total = 0
         self._last_sample_t: float | None = None
         self._stale = False
         self._window_faults = [0] * self.n_channels
-        self._stats = (np.full(self.n_channels, np.nan),) * 3
+        self._window_status = 0  # union of _window_faults
+        self._stats = ([math.nan] * self.n_channels,) * 3
         #: Union of the fault bits of all channels after the last update (int).
         self.status = 0
 
@@ -342,8 +384,9 @@ class SignalMonitor:
             chunk, dtype=float)
         k = x.shape[0]
         if k:
-            # the sum is finite when every sample is (an overflowing sum only costs the check)
-            if not math.isfinite(x.sum()) and (bad := ~np.isfinite(x)).any():
+            # the sum is finite when every sample is (an overflowing sum only costs the
+            # check); summed as Python floats: a numpy reduction costs ~3x more when cold
+            if not math.isfinite(sum(x.ravel().tolist())) and (bad := ~np.isfinite(x)).any():
                 rows = np.nonzero(bad.any(axis=1))[0]
                 for ch in np.nonzero(bad.any(axis=0))[0]:
                     last_row = rows[bad[rows, ch]].max()
@@ -359,12 +402,18 @@ class SignalMonitor:
             self._since_check = 0
             window = self._ring[:, self._write:self._write + self._n]
             self._stats = _window_stats(window, self.settings, self._basis)
-            self._window_faults = _faults(*self._stats, self.settings)
+            self._window_faults = faults = _faults(*self._stats, self.settings)
+            window_status = 0
+            for f in faults:
+                window_status |= f
+            self._window_status = window_status
         is_stale = stale or (t_s - self._last_sample_t > self._stale_after_s)
         self._stale = is_stale
-        status = 0
-        for ch in range(self.n_channels):
-            status |= self._channel_bits(ch)
+        status = self._window_status | (_STALE if is_stale else 0)
+        total, n = self._total, self._n
+        for last in self._last_nonfinite:
+            if last >= 0 and total - last <= n:
+                status |= _NONFINITE
         self.status = status
         return status
 
@@ -385,7 +434,6 @@ class SignalMonitor:
         """Typed verdict of the last update (allocates: for events, not every tick)."""
         ptp, clipped, mains = self._stats
         return SignalVerdict(tuple(
-            ChannelVerdict(ch, self.channel_faults(ch), float(ptp[ch]), float(clipped[ch]),
-                           float(mains[ch]))
+            ChannelVerdict(ch, self.channel_faults(ch), ptp[ch], clipped[ch], mains[ch])
             for ch in range(self.n_channels)
         ))
