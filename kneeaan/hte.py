@@ -256,14 +256,15 @@ KERNEL_FLAGS = ("-O2", "-fPIC", "-shared")
 
 def predictor_function(horizon_steps: int, known: int, lead_ticks: int,
                        slope_weights: np.ndarray | None, ramp_s: np.ndarray,
-                       cap: int) -> ca.Function:
+                       cap: int, sample_ticks: tuple[int, ...] | None = None) -> ca.Function:
     """One :meth:`HorizonPredictor.update` as a casadi Function (generated to C for the loop).
 
     ``hte_horizon(history[cap], now[3]) -> (history_next[cap], tau_h_hat[N])``: ``history``
     holds the last ``cap`` estimates, oldest first; ``now = (τ̂h of this tick, lower clip,
     upper clip)`` in N·m (±inf: no clip). ``slope_weights`` (1/s, over the newest estimates)
     is None for the strategies that hold the newest estimate; ``ramp_s`` is the time each
-    unknown step lies beyond the newest estimate, s.
+    unknown step lies beyond the newest estimate, s. ``sample_ticks``: only these steps are
+    output (default all N).
     """
     history = ca.SX.sym("history", cap)
     now = ca.SX.sym("now", 3)
@@ -277,6 +278,8 @@ def predictor_function(horizon_steps: int, known: int, lead_ticks: int,
             steps += [ramp_s[j] * slope + value for j in range(horizon_steps - known)]
         else:
             steps += [value] * (horizon_steps - known)
+    if sample_ticks is not None:
+        steps = [steps[j] for j in sample_ticks]
     tau = ca.vertcat(*steps)
     tau = ca.if_else(tau < lo, lo, tau)
     tau = ca.if_else(tau > hi, hi, tau)
@@ -287,10 +290,11 @@ def predictor_function(horizon_steps: int, known: int, lead_ticks: int,
 @functools.lru_cache(maxsize=16)
 def _predictor_kernel(horizon_steps: int, known: int, lead_ticks: int,
                       slope_weights: tuple[float, ...] | None, ramp_s: tuple[float, ...],
-                      cap: int, cache_dir: Path | str | None):
+                      cap: int, sample_ticks: tuple[int, ...] | None,
+                      cache_dir: Path | str | None):
     fn = predictor_function(horizon_steps, known, lead_ticks,
                             None if slope_weights is None else np.array(slope_weights),
-                            np.array(ramp_s), cap)
+                            np.array(ramp_s), cap, sample_ticks)
     built = codegen.build_functions({"kneeaan_hte": [fn]}, {"kernel": "hte_horizon"},
                                     KERNEL_FLAGS, cache_dir)
     return None if built is None else built[0]["hte_horizon"]
@@ -307,6 +311,9 @@ class HorizonPredictor:
     dt_s : float
         Control period, s.
     settings : HorizonSettings, optional
+    sample_ticks : sequence of int, optional
+        Output only these steps of the horizon (e.g. the ticks at the MPC's interval
+        starts), in this order; default all N.
     compiled : bool
         Run each update as one call of :func:`predictor_function` generated to C (compiled
         once and cached like the MPC) instead of ~6 numpy calls, for the control loop.
@@ -316,12 +323,13 @@ class HorizonPredictor:
 
     Attributes
     ----------
-    tau_h_hat : ndarray, shape (N,)
+    tau_h_hat : ndarray, shape (N,) or (len(sample_ticks),)
         The newest horizon prediction, N·m (overwritten by every :meth:`update`).
     """
 
     def __init__(self, model: HteModel, horizon_steps: int, dt_s: float,
-                 settings: HorizonSettings | None = None, *, compiled: bool = False,
+                 settings: HorizonSettings | None = None, *,
+                 sample_ticks=None, compiled: bool = False,
                  cache_dir: Path | str | None = None):
         self.settings = settings or HorizonSettings()
         check_option("strategy", self.settings.strategy, HORIZON_STRATEGIES)
@@ -352,8 +360,18 @@ class HorizonPredictor:
         else:
             self._ramp = np.full(j.shape, max(0.0, -model.lead_s))
         self._extrapolates = strategy in ("extrapolate", "compensate")
-        self.tau_h_hat = np.zeros(n)
-        self._tail = self.tau_h_hat[self._known:]
+        self._sample_ticks = None
+        if sample_ticks is not None:
+            ticks = np.asarray(sample_ticks)
+            if (ticks.ndim != 1 or ticks.size == 0 or ticks.dtype.kind not in "iu"
+                    or ticks.min() < 0 or ticks.max() >= n):
+                raise DataError(f"sample_ticks must be integers in [0, {n - 1}], "
+                                f"got {sample_ticks!r}")
+            self._sample_ticks = ticks.astype(np.intp)
+        self._full = np.zeros(n)  # every step (the numpy path computes all, then samples)
+        self._tail = self._full[self._known:]
+        self.tau_h_hat = (self._full if self._sample_ticks is None
+                          else np.zeros(self._sample_ticks.size))
         self._clip = self.settings.clip_nm
         if self._clip is not None:
             self._clip_lo, self._clip_hi = np.float64(-self._clip), np.float64(self._clip)
@@ -362,7 +380,9 @@ class HorizonPredictor:
             kernel = _predictor_kernel(
                 n, self._known, lead_ticks,
                 tuple(self._slope_w.tolist()) if self._extrapolates else None,
-                tuple(self._ramp.tolist()), cap, cache_dir)
+                tuple(self._ramp.tolist()), cap,
+                None if self._sample_ticks is None else tuple(self._sample_ticks.tolist()),
+                cache_dir)
             if kernel is not None:
                 # double-buffered history: each call reads one buffer and writes the other
                 self._history = (np.zeros(cap), np.zeros(cap))
@@ -382,6 +402,7 @@ class HorizonPredictor:
         """Forget the history (e.g. after an EMG fault)."""
         self._ring.fill(0.0)
         self._primed = False
+        self._full.fill(0.0)
         self.tau_h_hat.fill(0.0)
 
     def update(self, envelope_now) -> np.ndarray:
@@ -415,7 +436,7 @@ class HorizonPredictor:
         ring[w] = value
         ring[w + cap] = value
         end = w + cap + 1  # ring[end - m:end] = the m newest estimates, oldest first
-        out = self.tau_h_hat
+        out = self._full
         known = self._known
         if known:
             # step j uses the estimate made j - L ticks ago... i.e. L - j ticks back
@@ -431,7 +452,9 @@ class HorizonPredictor:
             # np.clip's Python wrapper costs ~3 µs here; the two ufuncs give the same values
             np.maximum(out, self._clip_lo, out=out)
             np.minimum(out, self._clip_hi, out=out)
-        return out
+        if self._sample_ticks is not None:
+            np.take(out, self._sample_ticks, out=self.tau_h_hat)
+        return self.tau_h_hat
 
 
 def predict_horizon(model: HteModel, envelope, horizon_steps: int, dt_s: float,

@@ -200,6 +200,9 @@ def test_clip_and_reset(compiled, mpc_cache_dir):
 
 
 def test_predictor_validation():
+    for bad in ([], [0, 5], [-1], [0.5]):
+        with pytest.raises(DataError, match="sample_ticks"):
+            HorizonPredictor(_model(0.0), 5, DT, sample_ticks=bad)
     with pytest.raises(ValidationError):
         HorizonSettings(strategy="magic")
     with pytest.raises(ValidationError):
@@ -328,10 +331,18 @@ def test_compiled_predictor_equals_numpy(lead_s, mpc_cache_dir):
             ref = HorizonPredictor(_model(lead_s), 96, DT, settings)
             fast = HorizonPredictor(_model(lead_s), 96, DT, settings, compiled=True,
                                     cache_dir=mpc_cache_dir)
+            # the loop's form: only the ticks at the MPC's interval starts
+            ticks = np.arange(0, 96, 5)
+            sampled = [HorizonPredictor(_model(lead_s), 96, DT, settings, sample_ticks=ticks,
+                                        compiled=c, cache_dir=mpc_cache_dir)
+                       for c in (False, True)]
             assert fast.backend == "compiled" and ref.backend == "numpy"
             for i in range(600):
                 if i == 300:
-                    ref.reset()
-                    fast.reset()
-                np.testing.assert_allclose(fast.update(env[i]), ref.update(env[i]),
-                                           rtol=0, atol=1e-10)
+                    for p in (ref, fast, *sampled):
+                        p.reset()
+                full = ref.update(env[i])
+                np.testing.assert_allclose(fast.update(env[i]), full, rtol=0, atol=1e-10)
+                for p in sampled:
+                    np.testing.assert_allclose(p.update(env[i]), full[ticks], rtol=0,
+                                               atol=1e-10)

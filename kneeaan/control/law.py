@@ -293,9 +293,12 @@ class ControlLaw:
         self._hte_index = np.rint(self._offsets[:n] / tick_s).astype(np.intp)
         self._predictor = (
             HorizonPredictor(cfg.hte, int(self._hte_index[-1]) + 1, tick_s,
-                             HorizonSettings(strategy=cfg.horizon_prediction), compiled=True)
+                             HorizonSettings(strategy=cfg.horizon_prediction),
+                             sample_ticks=self._hte_index, compiled=True)
             if cfg.hte is not None else None
         )
+        if self._predictor is not None:
+            self._tau_h_h = self._predictor.tau_h_hat  # the predictor fills it in place
         self._fla = ModeDetector(cfg.p_a, cfg.p_s, horizon_steps=n, compiled=True)
         self._safety = SafetySupervisor(cfg.safety, cfg.soft_start_s,
                                         emg_rate_hz=cfg.emg_rate_hz,
@@ -525,9 +528,7 @@ class ControlLaw:
         # 2. HTE now and over the horizon
         hte_on = self._predictor is not None and sup.emg_ok
         if hte_on:
-            per_tick = self._predictor.update(env)
-            np.take(per_tick, self._hte_index, out=self._tau_h_h)
-            tau_h_hat = float(per_tick[0])
+            tau_h_hat = float(self._predictor.update(env)[0])  # fills _tau_h_h
         else:
             tau_h_hat = 0.0
             self._tau_h_h.fill(0.0)

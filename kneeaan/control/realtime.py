@@ -510,6 +510,9 @@ class RealtimeLoop:
                     stop_tick = tick
                     self.stop_reason = "safe stop by the safety supervisor"
                 actuator.command_torque(tau_e)
+                # compute time: wake-up to torque command; what follows is bookkeeping
+                # (the simulator's reference display and ground truth, the record)
+                end_ns = time.monotonic_ns()
                 backend.show_reference(float(record["theta_ref"]),
                                        float(record["theta_dot_ref"]))
                 truth = backend.ground_truth()
@@ -519,7 +522,6 @@ class RealtimeLoop:
                 else:
                     record["sim_tau_h"] = truth["tau_h"]
                     record["sim_activation"] = truth["activation"]
-                end_ns = time.monotonic_ns()
 
                 compute_s = (end_ns - start_ns) * 1e-9
                 flags = int(record["flags"])

@@ -26,7 +26,7 @@ RECORD_DTYPE = np.dtype(
         ("mode_weight", "f8"),
         ("cost", "f8"),
         ("solve_time", "f8"),  # s
-        ("compute_time", "f8"),  # s, whole tick
+        ("compute_time", "f8"),  # s, tick start (wake-up) to torque command
         ("lateness", "f8"),  # s, tick start minus its deadline
         ("flags", "u4"),  # kneeaan.control.flags.Flag bits
         ("emg_envelope", "f8", (2,)),  # mV
