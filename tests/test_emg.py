@@ -434,3 +434,36 @@ def test_monitor_statistics_equal_check_window_for_random_chunkings(seed, name):
         compared += 1
     assert compared > 100
     assert seen & expect, (name, seen)
+
+
+def test_screen_then_observe_is_update_with_the_window_verdict_one_step_later():
+    """The loop's split: screen (non-finite, stale) before the command, observe (window
+    pass) after it. Screening sees non-finite samples and staleness at once; the window
+    bits reach it from the next screen; after observe the status equals update's."""
+    rng = np.random.default_rng(31)
+    raw, settings, _ = _scenario("flat", rng)
+    raw[int(0.9 * FS), 0] = np.nan
+    whole, split = SignalMonitor(FS, 2, settings), SignalMonitor(FS, 2, settings)
+    previous = 0
+    b = 0
+    while b < raw.shape[0]:
+        a, b = b, min(raw.shape[0], b + int(rng.integers(0, 10)))
+        expected = whole.update(raw[a:b], b / FS)
+        screened = split.screen(raw[a:b], b / FS)
+        chunk_nonfinite = not np.isfinite(raw[a:b]).all()
+        # window bits as of the previous update; this chunk's non-finite samples at once
+        assert screened & ~int(SignalFault.NONFINITE) == previous & ~int(SignalFault.NONFINITE)
+        if chunk_nonfinite:
+            assert screened & SignalFault.NONFINITE
+        split.observe()
+        assert split.status == expected
+        assert split.verdict() == whole.verdict()
+        previous = expected
+    assert SignalFault(previous) & SignalFault.FLAT
+    # a chunk screened twice without observe is not lost: the second screen observes it
+    a_mon, b_mon = SignalMonitor(FS, 2, settings), SignalMonitor(FS, 2, settings)
+    for i in range(0, 1200, 6):
+        a_mon.update(raw[i:i + 6], (i + 6) / FS)
+        b_mon.screen(raw[i:i + 6], (i + 6) / FS)
+    b_mon.observe()
+    assert a_mon.verdict() == b_mon.verdict()

@@ -313,6 +313,7 @@ class ControlLaw:
         self._estop = False
         self._pending_stop: tuple[str, str, bool] | None = None
         self._views: _RecordViews | None = None  # of the last record passed to tick
+        self._pending_record: tuple | None = None  # control() done, complete_tick() due
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -372,6 +373,7 @@ class ControlLaw:
 
         Resets the filter, the supervisor, the solver's warm start and the reference clock.
         """
+        self.complete_tick()  # a record left open by a previous run
         t = feedback.t_s
         tau0 = feedback.tau_e_measured if math.isfinite(feedback.tau_e_measured) else 0.0
         self._safety.reset(t, tau0)
@@ -462,7 +464,31 @@ class ControlLaw:
         return False
 
     def tick(self, feedback: JointFeedback, emg: EmgChunk, out) -> float:
-        """Run one control period.
+        """Run one control period: :meth:`control` then :meth:`complete_tick`.
+
+        Parameters
+        ----------
+        feedback : JointFeedback
+        emg : EmgChunk
+        out : numpy.void or 0-d structured ndarray of ``RECORD_DTYPE``
+            As for :meth:`control`; complete on return.
+
+        Returns
+        -------
+        float
+            τe to command, N·m, already checked by the safety supervisor.
+        """
+        tau_e = self.control(feedback, emg, out)
+        self.complete_tick()
+        return tau_e
+
+    def control(self, feedback: JointFeedback, emg: EmgChunk, out) -> float:
+        """The tick's critical path, from the readings to the torque to command.
+
+        The real-time loop commands the returned τe and then calls :meth:`complete_tick`
+        (the EMG window checks and the record), so the work the command does not need is
+        not part of the control latency. Forgetting :meth:`complete_tick` is safe: the next
+        :meth:`control` runs it first.
 
         Parameters
         ----------
@@ -471,16 +497,18 @@ class ControlLaw:
         emg : EmgChunk
             EMG samples that arrived since the previous tick.
         out : numpy.void or 0-d structured ndarray of ``RECORD_DTYPE``
-            The tick's record; every field except ``tick``, ``compute_time``, ``lateness``
-            and ``sim_*`` is written. The real-time loop passes the same 0-d record every
-            tick: the law keeps views over its fields (writing a ``np.void`` field by field
-            costs several µs more).
+            The tick's record; after :meth:`complete_tick` every field except ``tick``,
+            ``compute_time``, ``lateness`` and ``sim_*`` is written. The real-time loop
+            passes the same 0-d record every tick: the law keeps views over its fields
+            (writing a ``np.void`` field by field costs several µs more).
 
         Returns
         -------
         float
             τe to command, N·m, already checked by the safety supervisor.
         """
+        if self._pending_record is not None:
+            self.complete_tick()
         if not self._started:
             self.start(feedback)
         views = self._views
@@ -514,16 +542,6 @@ class ControlLaw:
             self._event(t, "emg-overflow",
                         f"{n_raw} EMG samples in one tick; the record keeps the newest "
                         f"{MAX_EMG_PER_TICK} (the envelope used all)")
-        out["emg_count"] = k_raw
-        if k_raw:
-            emg_t, emg_raw = (views.emg_t, views.emg_raw) if views is not None else (
-                out["emg_t"], out["emg_raw"])
-            if k_raw == n_raw:
-                emg_t[:k_raw] = emg.t_s
-                emg_raw[:k_raw, :emg.samples_mv.shape[1]] = emg.samples_mv
-            else:
-                emg_t[:k_raw] = emg.t_s[n_raw - k_raw:]
-                emg_raw[:k_raw, :emg.samples_mv.shape[1]] = emg.samples_mv[n_raw - k_raw:]
 
         # 2. HTE now and over the horizon
         hte_on = self._predictor is not None and sup.emg_ok
@@ -618,15 +636,34 @@ class ControlLaw:
         row = (t, theta, theta_dot, theta_ref, theta_dot_ref, href.phase, tau_e,
                feedback.tau_e_measured, tau_h_hat, mu_a, mu_s, self._mode_weight_h[0], cost,
                solve_time)
+        self._pending_record = (out, views, row, int(flags), env, emg, k_raw)
+        return tau_e
+
+    def complete_tick(self) -> None:
+        """After the torque command: the EMG monitor takes the tick's samples into its
+        window (flat / saturation / mains verdicts count from the next tick) and the
+        tick's record is written. No-op when there is nothing to complete."""
+        pending = self._pending_record
+        if pending is None:
+            return
+        self._pending_record = None
+        out, views, row, flags, env, emg, k_raw = pending
+        self._safety.observe_emg()
         out["flags"] = flags
+        out["emg_count"] = k_raw
         if views is not None:
             views.floats[:] = row
             views.emg_envelope[:env.shape[0]] = env
+            emg_t, emg_raw = views.emg_t, views.emg_raw
         else:
             for name, value in zip(_TICK_FLOATS, row, strict=True):
                 out[name] = value
             out["emg_envelope"][:env.shape[0]] = env
-        return tau_e
+            emg_t, emg_raw = out["emg_t"], out["emg_raw"]
+        if k_raw:
+            n_raw = emg.samples_mv.shape[0]
+            emg_t[:k_raw] = emg.t_s[n_raw - k_raw:]
+            emg_raw[:k_raw, :emg.samples_mv.shape[1]] = emg.samples_mv[n_raw - k_raw:]
 
 
 def _merge(base: dict, update: dict) -> dict:

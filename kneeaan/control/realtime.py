@@ -504,15 +504,16 @@ class RealtimeLoop:
                 if self.stop_reason is not None and stop_tick < 0:
                     stop_tick = tick
                 emg = emg_source.read()
-                tau_e = law.tick(feedback, emg, record)
+                tau_e = law.control(feedback, emg, record)
                 if stop_tick < 0 and law.stopping:
                     # the law's own safe stop (a fault): no later boundary may relabel it
                     stop_tick = tick
                     self.stop_reason = "safe stop by the safety supervisor"
                 actuator.command_torque(tau_e)
-                # compute time: wake-up to torque command; what follows is bookkeeping
-                # (the simulator's reference display and ground truth, the record)
+                # compute time: wake-up to torque command; what follows is housekeeping
+                # (the EMG window checks, the record, the simulator's ground truth)
                 end_ns = time.monotonic_ns()
+                law.complete_tick()
                 backend.show_reference(float(record["theta_ref"]),
                                        float(record["theta_dot_ref"]))
                 truth = backend.ground_truth()

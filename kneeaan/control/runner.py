@@ -47,8 +47,9 @@ def run_closed_loop(
     -------
     ndarray of RECORD_DTYPE, shape (n_ticks,)
         One record per tick; ``tick`` counts from 0, ``compute_time`` is the time of
-        ``law.tick`` (s), ``lateness`` is 0 (unpaced), ``sim_*`` hold the backend's truth
-        (NaN without one). Events stay in the law (``law.pop_events()``).
+        ``law.control`` (s: readings to torque, as in the real-time loop), ``lateness`` is
+        0 (unpaced), ``sim_*`` hold the backend's truth (NaN without one). Events stay in
+        the law (``law.pop_events()``).
     """
     if not duration_s > 0:
         raise ConfigError(f"run_closed_loop: duration_s must be > 0 s, got {duration_s!r}")
@@ -67,9 +68,10 @@ def run_closed_loop(
         chunk = emg.read()
         rec = records[i:i + 1].reshape(())  # a 0-d view, as the real-time loop passes
         t0 = clock()
-        tau_e = law.tick(feedback, chunk, rec)
+        tau_e = law.control(feedback, chunk, rec)
         compute = clock() - t0
         actuator.command_torque(tau_e)
+        law.complete_tick()
         backend.show_reference(float(rec["theta_ref"]), float(rec["theta_dot_ref"]))
         rec["tick"] = i
         rec["compute_time"] = compute

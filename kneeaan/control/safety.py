@@ -244,7 +244,8 @@ class SafetySupervisor:
 
     def check_emg(self, t_s: float, chunk: EmgChunk) -> bool:
         """Stale / flat / saturated / non-finite checks (``kneeaan.emg.checks``) with
-        recovery hysteresis.
+        recovery hysteresis. Non-finite samples and staleness are judged on ``chunk``; the
+        window verdicts (flat, saturated) are those of the last :meth:`observe_emg`.
 
         Returns
         -------
@@ -252,7 +253,7 @@ class SafetySupervisor:
             True if the chunk's samples may be fed to the envelope filter (all finite).
             ``self.emg_ok`` says whether the HTE is on.
         """
-        status = self.emg_monitor.update(chunk.samples_mv, t_s, stale=chunk.stale)
+        status = self.emg_monitor.screen(chunk.samples_mv, t_s, stale=chunk.stale)
         blocking = status & _HTE_BLOCKING
         if blocking:
             self.flags |= Flag.EMG_FAULT
@@ -275,6 +276,11 @@ class SafetySupervisor:
                             f"EMG clean for {self.settings.emg_recover_s:.3g} s after "
                             f"{self._emg_fault_kind} EMG: HTE on")
         return not (status & _NONFINITE)
+
+    def observe_emg(self) -> None:
+        """After the torque command: add the screened chunk to the EMG monitor's window
+        (flat / saturation / mains verdicts, used from the next :meth:`check_emg` on)."""
+        self.emg_monitor.observe()
 
     def check_solver(self, t_s: float, ok: bool, overrun: bool, detail: str) -> bool:
         """Account for one MPC step.

@@ -306,8 +306,9 @@ class SignalMonitor:
     -----
     Samples go into a doubled, channel-major ring buffer, so the window is always one
     contiguous slice per channel in time order. Non-finite samples and staleness are judged
-    on every :meth:`update`; flat, saturation and mains every ``check_interval_s`` once the
-    window is full (before that those bits stay clear). A non-finite sample latches
+    on every :meth:`update` (or :meth:`screen`); flat, saturation and mains every
+    ``check_interval_s`` once the window is full (before that those bits stay clear), in
+    :meth:`update` (or :meth:`observe`). A non-finite sample latches
     ``NONFINITE`` on its channel until it has left the window; meanwhile the channel's
     window statistics are those of the window with that sample set to 0.
 
@@ -339,6 +340,7 @@ class SignalMonitor:
         self._window_faults = [0] * self.n_channels
         self._window_status = 0  # union of _window_faults
         self._stats = ([math.nan] * self.n_channels,) * 3
+        self._pending: np.ndarray | None = None  # screened, not yet in the window
         #: Union of the fault bits of all channels after the last update (int).
         self.status = 0
 
@@ -364,7 +366,8 @@ class SignalMonitor:
         self._count = min(n, self._count + k)
 
     def update(self, chunk, t_s: float, *, stale: bool = False) -> int:
-        """Add one chunk of raw samples and return the current fault bits.
+        """Add one chunk of raw samples and return the current fault bits
+        (:meth:`screen` then :meth:`observe`).
 
         Parameters
         ----------
@@ -380,6 +383,34 @@ class SignalMonitor:
         int
             Union of :class:`SignalFault` bits over all channels (0 when clean).
         """
+        self.screen(chunk, t_s, stale=stale)
+        self.observe()
+        return self.status
+
+    def screen(self, chunk, t_s: float, *, stale: bool = False) -> int:
+        """The checks a chunk needs before its samples are used: non-finite samples and
+        staleness; the window bits are those of the last :meth:`observe`.
+
+        The control loop screens before the torque command and calls :meth:`observe`
+        after it, so the window pass is not part of the tick's latency (its verdict then
+        counts from the next tick, within ``check_interval_s`` as before).
+
+        Parameters
+        ----------
+        chunk : ndarray, shape (k, n_channels)
+            New raw EMG, mV (``k`` may be 0).
+        t_s : float
+            Current time (tick time), s; used for staleness only.
+        stale : bool
+            The source itself reports a stale stream.
+
+        Returns
+        -------
+        int
+            Union of :class:`SignalFault` bits over all channels (0 when clean).
+        """
+        if self._pending is not None:
+            self.observe()  # the previous chunk was screened but not observed
         x = chunk if type(chunk) is np.ndarray and chunk.dtype == np.float64 else np.asarray(
             chunk, dtype=float)
         k = x.shape[0]
@@ -392,12 +423,23 @@ class SignalMonitor:
                     last_row = rows[bad[rows, ch]].max()
                     self._last_nonfinite[ch] = self._total + int(last_row)
                 x = np.where(bad, 0.0, x)
-            self._push(x)
+            self._pending = x
             self._total += k
             self._last_sample_t = t_s
-            self._since_check += k
         elif self._last_sample_t is None:
             self._last_sample_t = t_s
+        self._stale = stale or (t_s - self._last_sample_t > self._stale_after_s)
+        return self._update_status()
+
+    def observe(self) -> None:
+        """Add the last screened chunk to the window and, every ``check_interval_s`` once
+        the window is full, evaluate flat, saturation and mains on it."""
+        x = self._pending
+        if x is None:
+            return
+        self._pending = None
+        self._push(x)
+        self._since_check += x.shape[0]
         if self._count == self._n and self._since_check >= self._check_every:
             self._since_check = 0
             window = self._ring[:, self._write:self._write + self._n]
@@ -407,9 +449,10 @@ class SignalMonitor:
             for f in faults:
                 window_status |= f
             self._window_status = window_status
-        is_stale = stale or (t_s - self._last_sample_t > self._stale_after_s)
-        self._stale = is_stale
-        status = self._window_status | (_STALE if is_stale else 0)
+        self._update_status()
+
+    def _update_status(self) -> int:
+        status = self._window_status | (_STALE if self._stale else 0)
         total, n = self._total, self._n
         for last in self._last_nonfinite:
             if last >= 0 and total - last <= n:
