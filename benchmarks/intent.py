@@ -2,8 +2,10 @@
 
 Prints the median, p99 and max compute time of one tick (a 4–5 sample EMG chunk at
 2048 Hz / 500 Hz, the HTE horizon of N = 20 steps, the FLA over the horizon), and of each
-part. With ``--horizon`` it also measures, on the simulator, how well each horizon
-strategy predicts the true future human torque (docs/human-intent.md).
+part, for the numpy implementations and for the compiled kernels the control loop uses
+(``compiled=True``: HTE horizon, FLA and reference as casadi-generated C). With
+``--horizon`` it also measures, on the simulator, how well each horizon strategy predicts
+the true future human torque (docs/human-intent.md).
 
     .venv/bin/python benchmarks/intent.py [--ticks 20000] [--horizon]
 """
@@ -34,7 +36,7 @@ def _stats(samples_ns: np.ndarray) -> str:
             f"max {us.max():7.1f} µs")
 
 
-def bench_tick(ticks: int) -> None:
+def bench_tick(ticks: int, compiled: bool) -> None:
     rng = np.random.default_rng(0)
     raw = 0.05 * rng.standard_normal((int(ticks / RATE_HZ * EMG_HZ) + 64, 2))
     bounds = np.floor(np.arange(ticks + 1) / RATE_HZ * EMG_HZ).astype(int)
@@ -44,11 +46,12 @@ def bench_tick(ticks: int) -> None:
     filt = EnvelopeFilter(EMG_HZ, 2)
     # the MPC's N = 20 intervals of 10 ms: τ̂h per tick over 0.2 s, sampled every 5 ticks
     predictor = HorizonPredictor(model, 5 * (N - 1) + 1, dt,
-                                 HorizonSettings(strategy="compensate"))
-    index = np.arange(N) * 5
-    tau_h = np.empty(N)
-    detector = ModeDetector(0.5, 1.0, horizon_steps=N)
-    reference = HaltingReference(SinusoidReference(), N + 1, 0.01)
+                                 HorizonSettings(strategy="compensate"),
+                                 sample_ticks=np.arange(N) * 5, compiled=compiled)
+    detector = ModeDetector(0.5, 1.0, horizon_steps=N, compiled=compiled)
+    reference = HaltingReference(SinusoidReference(), N + 1, 0.01, compiled=compiled)
+    # as the loop does: the FLA bound once to the horizon buffers
+    fla_horizon = detector.bind(predictor.tau_h_hat, reference.theta_dot_fla[:N])
     parts = np.empty((ticks, 4), dtype=np.int64)
     total = np.empty(ticks, dtype=np.int64)
     clock = time.perf_counter_ns
@@ -59,20 +62,20 @@ def bench_tick(ticks: int) -> None:
             t0 = clock()
             env = filt.update(chunks[i])
             t1 = clock()
-            np.take(predictor.update(env), index, out=tau_h)
+            tau_h = predictor.update(env)
             t2 = clock()
-            m = detector.evaluate_horizon(tau_h, reference.theta_dot_fla[:N])
+            fla_horizon()
             t3 = clock()
             reference.advance(dt, detector.mu_s[0])
             t4 = clock()
             parts[i] = (t1 - t0, t2 - t1, t3 - t2, t4 - t3)
             total[i] = t3 - t0
-        assert math.isfinite(float(m[0]))
+        assert math.isfinite(float(detector.mode_weight[0]))
     finally:
         gc.enable()
     warm = slice(ticks // 10, None)
     print(f"one tick, envelope + HTE horizon (N={N}) + FLA over the horizon, "
-          f"{ticks} ticks:")
+          f"{ticks} ticks, {predictor.backend} kernels:")
     print(f"  total            {_stats(total[warm])}")
     for name, col in (("envelope update", 0), ("HTE horizon", 1), ("FLA horizon", 2),
                       ("reference (+halt)", 3)):
@@ -146,7 +149,8 @@ def main() -> None:
     parser.add_argument("--horizon", action="store_true",
                         help="also compare the horizon strategies on the simulator")
     args = parser.parse_args()
-    bench_tick(args.ticks)
+    for compiled in (False, True):
+        bench_tick(args.ticks, compiled)
     if args.horizon:
         bench_horizon()
 

@@ -5,7 +5,9 @@ calibration, N = 20 MPC intervals, condition EA) through the real controller pro
 supervisor, then reads the log and prints:
 
 - lateness (tick start − its deadline): p50, p99, p99.9, max, and ticks late by > 1 ms;
-- compute time of the whole tick (read → law → command → ground truth), p50/p99/p99.9/max;
+- compute time of the tick: wake-up → commands and heartbeat → joint reading → law.control →
+  torque command (the EMG half of the cycle, the record and the ground truth follow the
+  command), p50/p99/p99.9/max;
 - the MPC's own solve time; records dropped; deadlines skipped; the machine's load.
 
 ``--busy`` runs a second process spinning on a CPU during the session. Usage::

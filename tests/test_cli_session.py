@@ -65,7 +65,7 @@ def test_bad_input_exits_2_with_one_line(home, capsys, args, needle):
 def test_json_prints_log_path_and_summary(home, capsys):
     code = _kneeaan(home, "session", "--subject", "S1", "--mode", "aan", "--condition", "EA",
                     "--duration", "4", "--fast", "--json", "--preset", "paper", "--p-a",
-                    "0.3", "--adaptation")
+                    "0.3", "--adaptation", "--r-th", "0.9")
     out = capsys.readouterr().out
     assert code == 0
     payload = json.loads(out)  # stdout is exactly one JSON object
@@ -80,6 +80,9 @@ def test_json_prints_log_path_and_summary(home, capsys):
     # Extension assist: μA in the extension phase exceeds μA in flexion.
     assert summary["phases"]["extension"]["rms_mu_a"] > summary["phases"]["flexion"]["rms_mu_a"]
     assert summary["deadline_misses"] == 0  # unpaced: no deadlines
+    # halting acted (with R_th 0.9 the reference still reaches flexion within 4 s: at the
+    # default 0.5 it may stay halted in extension, so the phase checks above would not run)
+    assert summary["event_counts"]["halt"] >= 1
     log = read_session_log(log_path)
     assert payload["rows"] == payload["ticks"] == log.n_ticks
     assert log_path.name.endswith("-aan-EA.h5")
@@ -89,6 +92,7 @@ def test_json_prints_log_path_and_summary(home, capsys):
     assert bool(attrs["ground_truth"]) and attrs["virtual_subject"] == "paper-S1"
     assert attrs["config"]["p_a"] == 0.3
     assert attrs["preset_differences"]["adaptation"] == {"preset": False, "value": True}
+    assert attrs["config"]["r_th"] == 0.9
 
 
 def _spawn_session(home, duration_s, extra=()):

@@ -64,7 +64,9 @@ def test_emg_fault_switches_the_hte_off_then_back_on(aan_law, kind):
     t_back = run.events_of("emg-recovered")[0][0]
     assert AT <= t_fault <= AT + 0.3  # stale after 50 ms; saturation within a window
     assert t_back >= AT + 0.5 + aan_law.cfg.safety.emg_recover_s - 0.01
-    off = (rec["t"] >= t_fault) & (rec["t"] < t_back)
+    # the EMG read after tick k's command decides tick k + 1 (docs/control.md): the HTE is
+    # off from the tick after the one whose EMG showed the fault, on again after t_back
+    off = (rec["t"] > t_fault) & (rec["t"] <= t_back)
     assert (rec["flags"][off] & Flag.EMG_FAULT).all()
     assert np.all(rec["tau_h_hat"][off] == 0.0) and np.all(rec["mu_s"][off] == 0.0)
     # passive: m goes to 1, at the safe preset's limited rise rate
@@ -72,7 +74,8 @@ def test_emg_fault_switches_the_hte_off_then_back_on(aan_law, kind):
     rise = aan_law.cfg.mode_weight_rise_per_s
     assert np.all(np.diff(m) >= 0) and np.all(np.diff(m) <= rise * 0.002 + 1e-12)
     assert np.all(m[rec["t"][off] >= t_fault + 1.0 / rise] == 1.0)
-    assert not (rec["flags"][rec["t"] < t_fault] & Flag.EMG_FAULT).any()
+    assert not (rec["flags"][rec["t"] <= t_fault] & Flag.EMG_FAULT).any()
+    assert rec["tau_h_hat"][rec["t"] > t_back][0] != 0.0
     later = rec["t"] > t_back + 0.05
     assert np.abs(rec["tau_h_hat"][later]).max() > 1.0  # the HTE is back
 

@@ -1,5 +1,6 @@
-"""The law's two phases: ``control`` (readings → torque, the tick's latency) and
-``complete_tick`` (EMG window checks and the record, after the command)."""
+"""The law's two phases: ``control`` (joint reading → torque, the tick's latency) and
+``complete_tick`` (after the command: the record, and the EMG read then turned into the
+next tick's human-torque horizon)."""
 
 import numpy as np
 from control_truth import SIM, SUBJECT, truth_config
@@ -36,9 +37,9 @@ def _tick(law, feedback, emg, record, backend):
 
 
 def _two_phase(law, feedback, emg, record, backend):
-    tau_e = law.control(feedback, emg, record)
+    tau_e = law.control(feedback, record)
     backend.actuator.command_torque(tau_e)
-    law.complete_tick()
+    law.complete_tick(emg)
     return tau_e
 
 
@@ -60,25 +61,51 @@ def test_two_phases_equal_one_tick_bit_for_bit_with_emg_faults():
     assert not emg_fault[t < 0.8].any()
 
 
-def test_record_is_written_by_complete_tick_and_a_forgotten_one_is_run_by_the_next_control():
+def test_the_emg_read_after_a_command_shapes_the_next_tick_only():
+    """τ̂h of tick k comes from EMG up to tick k − 1: the record says what was used."""
+    cfg = truth_config(preset="paper")  # horizon prediction "hold": τ̂h = HTE(envelope)
+    law = ControlLaw.from_config(cfg)
+    backend = SimBackend(SIM, SUBJECT, "EA", seed=4)
+    backend.open()
+    hte = cfg.hte
+    recs = []
+    for _ in range(400):
+        record = np.zeros((), RECORD_DTYPE)
+        law.control(backend.actuator.read(), record)
+        assert record["theta_ref"] == 0.0 and record["emg_count"] == 0  # not written yet
+        law.complete_tick(backend.emg.read())
+        recs.append(record)
+        backend.advance(0.002)
+    recs = np.array(recs)
+    assert (recs["emg_count"][1:] > 0).all()
+    env = recs["emg_envelope"]
+    # the estimate each tick used is the HTE of the envelope its record holds
+    np.testing.assert_allclose(recs["tau_h_hat"], hte.b0 + hte.a1 * env[:, 0]
+                               + hte.a2 * env[:, 1], rtol=1e-12, atol=1e-12)
+    assert np.ptp(recs["tau_h_hat"]) > 0.2  # it moves: the check is not on a constant
+    # the record's envelope is the filter's state before this tick's samples: replaying
+    # the logged raw EMG through a fresh filter gives it one tick later
+    from kneeaan.emg import EnvelopeFilter
+    replay = EnvelopeFilter(SIM.timing.emg_rate_hz, 2)
+    for k in range(399):
+        chunk = recs["emg_raw"][k, :recs["emg_count"][k]].astype(float)
+        after_k = replay.update(chunk).copy()
+        np.testing.assert_allclose(env[k + 1], after_k, rtol=1e-5, atol=1e-7)
+    backend.close()
+
+
+def test_a_forgotten_complete_tick_is_run_by_the_next_control_without_emg():
     law = ControlLaw.from_config(truth_config())
     backend = SimBackend(SIM, SUBJECT, "EA", seed=4)
     backend.open()
     backend.advance(0.002)
-    record = np.zeros((), RECORD_DTYPE)
-    law.control(backend.actuator.read(), backend.emg.read(), record)
-    assert record["theta_ref"] == 0.0 and record["emg_count"] == 0  # not written yet
-    law.complete_tick()
-    t0, count0 = float(record["t"]), int(record["emg_count"])
-    assert count0 > 0 and np.isfinite(record["theta_ref"])
+    first = np.zeros((), RECORD_DTYPE)
+    law.control(backend.actuator.read(), first)
     backend.advance(0.002)
     second = np.zeros((), RECORD_DTYPE)
-    law.control(backend.actuator.read(), backend.emg.read(), second)
-    backend.advance(0.002)
-    third = np.zeros((), RECORD_DTYPE)
-    law.control(backend.actuator.read(), backend.emg.read(), third)  # completes `second`
-    assert float(second["t"]) > t0 and int(second["emg_count"]) > 0
-    assert third["theta_ref"] == 0.0
-    law.complete_tick()
-    assert float(third["t"]) > float(second["t"])
+    law.control(backend.actuator.read(), second)  # completes `first`, with no EMG
+    assert np.isfinite(first["theta_ref"]) and first["emg_count"] == 0
+    assert second["theta_ref"] == 0.0
+    law.complete_tick(backend.emg.read())
+    assert float(second["t"]) > float(first["t"]) and second["emg_count"] > 0
     backend.close()

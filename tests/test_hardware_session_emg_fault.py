@@ -4,7 +4,6 @@ default) or also safe-stops it (``stop``), in the supervisor and in a whole sess
 import numpy as np
 import pytest
 
-from kneeaan.control.flags import Flag
 from kneeaan.control.safety import SafetySettings, SafetySupervisor
 from kneeaan.hardware.base import EmgChunk, JointFeedback
 
@@ -27,12 +26,12 @@ def test_stale_emg_turns_the_hte_off_and_stops_only_when_configured(answer):
         t = i * DT
         assert _tick(sup, t, EmgChunk(t + np.arange(4) / FS, 0.05 * rng.standard_normal((4, 2)),
                                       False)) == 5.0
-    assert sup.emg_ok and not sup.pop_events()
+    assert sup.emg_ok and not sup.emg_flagged and not sup.pop_events()
     t_fault = 100 * DT
     taus = [_tick(sup, t_fault + i * DT, EmgChunk(np.zeros(0), np.zeros((0, 2)), True))
             for i in range(100)]
     events = sup.pop_events()
-    assert not sup.emg_ok and sup.flags & Flag.EMG_FAULT
+    assert not sup.emg_ok and sup.emg_flagged  # the law's records carry Flag.EMG_FAULT
     assert events[0][:2] == (t_fault, "emg-fault") and "stale" in events[0][2]
     if answer == "passive":
         assert [k for _, k, _ in events] == ["emg-fault"]

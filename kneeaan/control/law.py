@@ -314,6 +314,9 @@ class ControlLaw:
         self._pending_stop: tuple[str, str, bool] | None = None
         self._views: _RecordViews | None = None  # of the last record passed to tick
         self._pending_record: tuple | None = None  # control() done, complete_tick() due
+        self._no_emg = EmgChunk(np.empty(0), np.empty((0, cfg.n_emg_channels)), False)
+        self._hte_on = False  # the prepared horizon's state (set by start/_prepare_intent)
+        self._tau_h_hat_now = 0.0
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -373,7 +376,7 @@ class ControlLaw:
 
         Resets the filter, the supervisor, the solver's warm start and the reference clock.
         """
-        self.complete_tick()  # a record left open by a previous run
+        self.complete_tick(self._no_emg)  # a record left open by a previous run
         t = feedback.t_s
         tau0 = feedback.tau_e_measured if math.isfinite(feedback.tau_e_measured) else 0.0
         self._safety.reset(t, tau0)
@@ -387,6 +390,7 @@ class ControlLaw:
         if self._solver is not None:
             self._solver.reset()
             self._warm_up(feedback)
+        self._prepare_intent(t, self._no_emg)  # the first tick's horizon: no EMG yet
         self._mu_s_last = 0.0
         self._started = True
         diffs = describe_differences(self.cfg)
@@ -469,7 +473,9 @@ class ControlLaw:
         Parameters
         ----------
         feedback : JointFeedback
+            The actuator reading of this tick.
         emg : EmgChunk
+            EMG samples that arrived since the previous tick.
         out : numpy.void or 0-d structured ndarray of ``RECORD_DTYPE``
             As for :meth:`control`; complete on return.
 
@@ -478,24 +484,25 @@ class ControlLaw:
         float
             τe to command, N·m, already checked by the safety supervisor.
         """
-        tau_e = self.control(feedback, emg, out)
-        self.complete_tick()
+        tau_e = self.control(feedback, out)
+        self.complete_tick(emg)
         return tau_e
 
-    def control(self, feedback: JointFeedback, emg: EmgChunk, out) -> float:
-        """The tick's critical path, from the readings to the torque to command.
+    def control(self, feedback: JointFeedback, out) -> float:
+        """The tick's critical path, from the joint reading to the torque to command:
+        reference, FLA, MPC (or PD) and the safety supervisor, on the human-torque horizon
+        the previous :meth:`complete_tick` prepared from the EMG.
 
-        The real-time loop commands the returned τe and then calls :meth:`complete_tick`
-        (the EMG window checks and the record), so the work the command does not need is
-        not part of the control latency. Forgetting :meth:`complete_tick` is safe: the next
-        :meth:`control` runs it first.
+        The real-time loop commands the returned τe, then reads the EMG and calls
+        :meth:`complete_tick`: the EMG half of the cycle (signal checks, envelope, HTE
+        horizon) runs after the command, for the next tick, so the control latency is the
+        joint state's path only. τ̂h at tick k is thereby built from the EMG read up to
+        tick k − 1 (2 ms older; the 2 Hz envelope itself lags by ≈ 115 ms).
 
         Parameters
         ----------
         feedback : JointFeedback
             The actuator reading of this tick.
-        emg : EmgChunk
-            EMG samples that arrived since the previous tick.
         out : numpy.void or 0-d structured ndarray of ``RECORD_DTYPE``
             The tick's record; after :meth:`complete_tick` every field except ``tick``,
             ``compute_time``, ``lateness`` and ``sim_*`` is written. The real-time loop
@@ -506,9 +513,14 @@ class ControlLaw:
         -------
         float
             τe to command, N·m, already checked by the safety supervisor.
+
+        Notes
+        -----
+        Calling :meth:`control` again without :meth:`complete_tick` completes the previous
+        tick with no EMG (an empty chunk: staleness keeps counting).
         """
         if self._pending_record is not None:
-            self.complete_tick()
+            self.complete_tick(self._no_emg)
         if not self._started:
             self.start(feedback)
         views = self._views
@@ -530,30 +542,13 @@ class ControlLaw:
             sup.trigger_stop(t, kind, reason, emergency=emergency)
             self._estop = self._estop or emergency
 
-        # 1. signal checks, envelope
+        # 1. joint-state checks; the HTE horizon (_tau_h_h) was prepared after the last
+        # command from the EMG read then (complete_tick)
         state_ok = sup.check_feedback(feedback)
-        if sup.check_emg(t, emg):
-            env = self._envelope.update(emg.samples_mv)
-        else:
-            env = self._envelope.latest
-        n_raw = emg.samples_mv.shape[0]
-        k_raw = n_raw if n_raw <= MAX_EMG_PER_TICK else MAX_EMG_PER_TICK
-        if k_raw < n_raw:
-            self._event(t, "emg-overflow",
-                        f"{n_raw} EMG samples in one tick; the record keeps the newest "
-                        f"{MAX_EMG_PER_TICK} (the envelope used all)")
+        hte_on = self._hte_on
+        tau_h_hat = self._tau_h_hat_now
 
-        # 2. HTE now and over the horizon
-        hte_on = self._predictor is not None and sup.emg_ok
-        if hte_on:
-            tau_h_hat = float(self._predictor.update(env)[0])  # fills _tau_h_h
-        else:
-            tau_h_hat = 0.0
-            self._tau_h_h.fill(0.0)
-            if self._predictor is not None:
-                self._predictor.reset()
-
-        # 3. reference over the horizon (halting: the reference's own clock stops)
+        # 2. reference over the horizon (halting: the reference's own clock stops)
         href = self._href
         was_halted = href.halted
         halted = href.advance(dt, self._mu_s_last)
@@ -564,7 +559,7 @@ class ControlLaw:
         theta_ref = float(href.theta_ref[0])
         theta_dot_ref = float(href.theta_dot_ref[0])
 
-        # 4. FLA → μA, μS, m over the horizon (fed the velocity the reference would have had)
+        # 3. FLA → μA, μS, m over the horizon (fed the velocity the reference would have had)
         if hte_on:
             self._fla_horizon()  # μA, μS over the horizon; m into _mode_weight_h
             fla = self._fla
@@ -588,7 +583,7 @@ class ControlLaw:
             self._mode_weight_h.fill(math.nan)
         self._mu_s_last = mu_s
 
-        # 5. MPC (or PD) → τe
+        # 4. MPC (or PD) → τe
         cost = math.nan
         solve_time = 0.0
         if not state_ok or sup.stopping:
@@ -625,30 +620,45 @@ class ControlLaw:
             tau_law = (cfg.pd.kp * (theta_ref - theta)
                        + cfg.pd.kd * (theta_dot_ref - theta_dot))
 
-        # 6. safety supervisor shapes and checks the torque
+        # 5. safety supervisor shapes and checks the torque
         tau_e = sup.shape_torque(t, tau_law, theta_dot)
         flags = sup.flags
         if halted:
             flags |= Flag.HALTED
         if self._estop:
             flags |= Flag.ESTOP
+        if sup.emg_flagged:
+            flags |= Flag.EMG_FAULT
 
         row = (t, theta, theta_dot, theta_ref, theta_dot_ref, href.phase, tau_e,
                feedback.tau_e_measured, tau_h_hat, mu_a, mu_s, self._mode_weight_h[0], cost,
                solve_time)
-        self._pending_record = (out, views, row, int(flags), env, emg, k_raw)
+        self._pending_record = (out, views, row, int(flags), t)
         return tau_e
 
-    def complete_tick(self) -> None:
-        """After the torque command: the EMG monitor takes the tick's samples into its
-        window (flat / saturation / mains verdicts count from the next tick) and the
-        tick's record is written. No-op when there is nothing to complete."""
+    def complete_tick(self, emg: EmgChunk) -> None:
+        """After the torque command: write the tick's record and prepare the next tick's
+        human-torque horizon from the EMG read now.
+
+        The record's ``emg_envelope`` and ``tau_h_hat`` are the values this tick used
+        (EMG up to the previous tick); its ``emg_t``/``emg_raw`` the samples of ``emg``.
+        ``emg`` then goes through the signal checks (non-finite, stale; the window checks
+        — flat, saturated, mains — every ``check_interval_s``), the envelope filter and
+        the HTE predictor. No-op before the first :meth:`control`.
+
+        Parameters
+        ----------
+        emg : EmgChunk
+            EMG samples that arrived since the previous tick.
+        """
         pending = self._pending_record
         if pending is None:
             return
         self._pending_record = None
-        out, views, row, flags, env, emg, k_raw = pending
-        self._safety.observe_emg()
+        out, views, row, flags, t = pending
+        env = self._envelope.latest  # the envelope this tick's τ̂h came from
+        n_raw = emg.samples_mv.shape[0]
+        k_raw = n_raw if n_raw <= MAX_EMG_PER_TICK else MAX_EMG_PER_TICK
         out["flags"] = flags
         out["emg_count"] = k_raw
         if views is not None:
@@ -661,9 +671,31 @@ class ControlLaw:
             out["emg_envelope"][:env.shape[0]] = env
             emg_t, emg_raw = out["emg_t"], out["emg_raw"]
         if k_raw:
-            n_raw = emg.samples_mv.shape[0]
             emg_t[:k_raw] = emg.t_s[n_raw - k_raw:]
             emg_raw[:k_raw, :emg.samples_mv.shape[1]] = emg.samples_mv[n_raw - k_raw:]
+        if k_raw < n_raw:
+            self._event(t, "emg-overflow",
+                        f"{n_raw} EMG samples in one tick; the record keeps the newest "
+                        f"{MAX_EMG_PER_TICK} (the envelope used all)")
+        self._prepare_intent(t, emg)
+
+    def _prepare_intent(self, t: float, emg: EmgChunk) -> None:
+        """Signal checks, envelope and HTE horizon from ``emg`` (read at tick time ``t``)
+        for the next :meth:`control`."""
+        sup = self._safety
+        if sup.check_emg(t, emg):
+            env = self._envelope.update(emg.samples_mv)
+        else:
+            env = self._envelope.latest
+        sup.observe_emg()
+        self._hte_on = self._predictor is not None and sup.emg_ok
+        if self._hte_on:
+            self._tau_h_hat_now = float(self._predictor.update(env)[0])  # fills _tau_h_h
+        else:
+            self._tau_h_hat_now = 0.0
+            self._tau_h_h.fill(0.0)
+            if self._predictor is not None:
+                self._predictor.reset()
 
 
 def _merge(base: dict, update: dict) -> dict:

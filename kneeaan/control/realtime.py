@@ -503,17 +503,17 @@ class RealtimeLoop:
                         self._request_stop(t_s, "end of plan")
                 if self.stop_reason is not None and stop_tick < 0:
                     stop_tick = tick
-                emg = emg_source.read()
-                tau_e = law.control(feedback, emg, record)
+                tau_e = law.control(feedback, record)
                 if stop_tick < 0 and law.stopping:
                     # the law's own safe stop (a fault): no later boundary may relabel it
                     stop_tick = tick
                     self.stop_reason = "safe stop by the safety supervisor"
                 actuator.command_torque(tau_e)
-                # compute time: wake-up to torque command; what follows is housekeeping
-                # (the EMG window checks, the record, the simulator's ground truth)
+                # compute time: wake-up to torque command. Then the EMG half of the cycle
+                # for the next tick (read, checks, envelope, HTE horizon), the record and
+                # the simulator's ground truth
                 end_ns = time.monotonic_ns()
-                law.complete_tick()
+                law.complete_tick(emg_source.read())
                 backend.show_reference(float(record["theta_ref"]),
                                        float(record["theta_dot_ref"]))
                 truth = backend.ground_truth()

@@ -65,13 +65,12 @@ def run_closed_loop(
             law.start(feedback)
         if before_tick is not None:
             before_tick(i, feedback.t_s)
-        chunk = emg.read()
         rec = records[i:i + 1].reshape(())  # a 0-d view, as the real-time loop passes
         t0 = clock()
-        tau_e = law.control(feedback, chunk, rec)
+        tau_e = law.control(feedback, rec)
         compute = clock() - t0
         actuator.command_torque(tau_e)
-        law.complete_tick()
+        law.complete_tick(emg.read())  # the EMG half of the cycle, for the next tick
         backend.show_reference(float(rec["theta_ref"]), float(rec["theta_dot_ref"]))
         rec["tick"] = i
         rec["compute_time"] = compute

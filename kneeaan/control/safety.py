@@ -153,6 +153,9 @@ class SafetySupervisor:
         self._fallback_ticks = 0
         self._solver_faulty = False
         self.emg_ok = True
+        #: The last EMG check found a fault or is still in its recovery time: the
+        #: EMG_FAULT bit of the records until the next check.
+        self.emg_flagged = False
         self._emg_fault_kind = ""
         self._emg_clean_since = math.nan
         self.emg_monitor.reset()
@@ -251,12 +254,13 @@ class SafetySupervisor:
         -------
         bool
             True if the chunk's samples may be fed to the envelope filter (all finite).
-            ``self.emg_ok`` says whether the HTE is on.
+            ``self.emg_ok`` says whether the HTE is on, ``self.emg_flagged`` whether the
+            records carry ``Flag.EMG_FAULT`` (a fault now or recovery pending).
         """
         status = self.emg_monitor.screen(chunk.samples_mv, t_s, stale=chunk.stale)
         blocking = status & _HTE_BLOCKING
+        self.emg_flagged = bool(blocking) or not self.emg_ok
         if blocking:
-            self.flags |= Flag.EMG_FAULT
             self._emg_clean_since = math.nan
             if self.emg_ok:
                 self.emg_ok = False
@@ -267,7 +271,6 @@ class SafetySupervisor:
                 else:
                     self._event(t_s, "emg-fault", message)
         elif not self.emg_ok:
-            self.flags |= Flag.EMG_FAULT
             if math.isnan(self._emg_clean_since):
                 self._emg_clean_since = t_s
             if t_s - self._emg_clean_since >= self.settings.emg_recover_s:
