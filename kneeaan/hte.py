@@ -314,6 +314,9 @@ class HorizonPredictor:
     sample_ticks : sequence of int, optional
         Output only these steps of the horizon (e.g. the ticks at the MPC's interval
         starts), in this order; default all N.
+    out : ndarray, optional
+        Contiguous float64 buffer to hold :attr:`tau_h_hat` (e.g. the MPC's parameter
+        vector, filled in place); default a new array.
     compiled : bool
         Run each update as one call of :func:`predictor_function` generated to C (compiled
         once and cached like the MPC) instead of ~6 numpy calls, for the control loop.
@@ -329,7 +332,7 @@ class HorizonPredictor:
 
     def __init__(self, model: HteModel, horizon_steps: int, dt_s: float,
                  settings: HorizonSettings | None = None, *,
-                 sample_ticks=None, compiled: bool = False,
+                 sample_ticks=None, out: np.ndarray | None = None, compiled: bool = False,
                  cache_dir: Path | str | None = None):
         self.settings = settings or HorizonSettings()
         check_option("strategy", self.settings.strategy, HORIZON_STRATEGIES)
@@ -370,8 +373,16 @@ class HorizonPredictor:
             self._sample_ticks = ticks.astype(np.intp)
         self._full = np.zeros(n)  # every step (the numpy path computes all, then samples)
         self._tail = self._full[self._known:]
-        self.tau_h_hat = (self._full if self._sample_ticks is None
-                          else np.zeros(self._sample_ticks.size))
+        size = n if self._sample_ticks is None else self._sample_ticks.size
+        if out is None:
+            self.tau_h_hat = self._full if self._sample_ticks is None else np.zeros(size)
+        else:
+            if (out.shape != (size,) or out.dtype != np.float64
+                    or not out.flags.c_contiguous or not out.flags.writeable):
+                raise DataError(f"out must be a writable contiguous float64 array of shape "
+                                f"({size},), got {out.dtype} {out.shape}")
+            self.tau_h_hat = out
+            out.fill(0.0)
         self._clip = self.settings.clip_nm
         if self._clip is not None:
             self._clip_lo, self._clip_hi = np.float64(-self._clip), np.float64(self._clip)
@@ -403,7 +414,7 @@ class HorizonPredictor:
         self._ring.fill(0.0)
         self._primed = False
         self._full.fill(0.0)
-        self.tau_h_hat.fill(0.0)
+        self.tau_h_hat.fill(0.0)  # may be the caller's buffer (``out``)
 
     def update(self, envelope_now) -> np.ndarray:
         """Add this tick's envelope and predict the horizon.
@@ -454,6 +465,8 @@ class HorizonPredictor:
             np.minimum(out, self._clip_hi, out=out)
         if self._sample_ticks is not None:
             np.take(out, self._sample_ticks, out=self.tau_h_hat)
+        elif self.tau_h_hat is not out:
+            self.tau_h_hat[:] = out
         return self.tau_h_hat
 
 

@@ -17,6 +17,7 @@ from pydantic import Field
 
 from kneeaan.compiled import codegen
 from kneeaan.config import FrozenModel
+from kneeaan.errors import DataError
 
 #: Flags for the reference kernel: IEEE semantics kept, plain -O2 suffices.
 KERNEL_FLAGS = ("-O2", "-fPIC", "-shared")
@@ -150,6 +151,9 @@ class HaltingReference:
         Spacing of the horizon samples, s (the MPC interval).
     settings : HaltingSettings, optional
         Default: halting off (the reference follows its clock unconditionally).
+    theta_ref_out : ndarray, optional
+        Contiguous float64 buffer of shape (horizon_points,) to hold :attr:`theta_ref`
+        (e.g. the MPC's parameter vector, filled in place); default a new array.
     compiled : bool
         Fill the horizon with :func:`reference_function` generated to C (compiled once and
         cached like the MPC): one foreign call instead of ~8 numpy calls, for the control
@@ -169,7 +173,8 @@ class HaltingReference:
     """
 
     def __init__(self, reference: SinusoidReference, horizon_points: int, dt_s: float,
-                 settings: HaltingSettings | None = None, *, compiled: bool = False,
+                 settings: HaltingSettings | None = None, *,
+                 theta_ref_out: np.ndarray | None = None, compiled: bool = False,
                  cache_dir: Path | str | None = None):
         self.reference = reference
         self.settings = settings or HaltingSettings()
@@ -184,7 +189,14 @@ class HaltingReference:
         self._dot_gain_n = np.full(n, -reference.amplitude_rad * self._w)
         self._amp_n = np.full(n, reference.amplitude_rad)
         self._offset_n = np.full(n, reference.offset_rad)
-        self.theta_ref = np.empty(n)
+        if theta_ref_out is None:
+            self.theta_ref = np.empty(n)
+        elif (theta_ref_out.shape != (n,) or theta_ref_out.dtype != np.float64
+              or not theta_ref_out.flags.c_contiguous or not theta_ref_out.flags.writeable):
+            raise DataError(f"theta_ref_out must be a writable contiguous float64 array of "
+                             f"shape ({n},), got {theta_ref_out.dtype} {theta_ref_out.shape}")
+        else:
+            self.theta_ref = theta_ref_out
         self.theta_dot_ref = np.empty(n)
         self.theta_dot_fla = np.empty(n)
         self._kernel_call = None

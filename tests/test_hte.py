@@ -346,3 +346,27 @@ def test_compiled_predictor_equals_numpy(lead_s, mpc_cache_dir):
                 for p in sampled:
                     np.testing.assert_allclose(p.update(env[i]), full[ticks], rtol=0,
                                                atol=1e-10)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_predictor_fills_a_callers_buffer(compiled, mpc_cache_dir):
+    """``out``: the horizon lands in the caller's array (the loop passes the MPC's
+    parameter vector), the same values as the predictor's own; a bad buffer is refused."""
+    env, _ = _estimates(200)
+    ticks = np.arange(0, 96, 5)
+    settings = HorizonSettings(strategy="compensate")
+    own = HorizonPredictor(_model(-0.06), 96, DT, settings, sample_ticks=ticks)
+    host = np.full(30, 7.0)
+    buffer = host[5:25]
+    theirs = HorizonPredictor(_model(-0.06), 96, DT, settings, sample_ticks=ticks,
+                              out=buffer, compiled=compiled, cache_dir=mpc_cache_dir)
+    assert theirs.tau_h_hat is buffer and (buffer == 0).all()
+    for i in range(200):
+        assert theirs.update(env[i]) is buffer
+        np.testing.assert_allclose(buffer, own.update(env[i]), rtol=0, atol=1e-10)
+    assert (host[:5] == 7.0).all() and (host[25:] == 7.0).all()
+    theirs.reset()
+    assert (buffer == 0).all()
+    for bad in (np.zeros(19), np.zeros(20, dtype=np.float32), np.zeros(40)[::2]):
+        with pytest.raises(DataError, match="out must be"):
+            HorizonPredictor(_model(0.0), 96, DT, settings, sample_ticks=ticks, out=bad)

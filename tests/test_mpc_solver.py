@@ -197,3 +197,20 @@ def test_model_equation_sign_in_the_ocp():
     residual = np.asarray(g(w, p)).ravel()
     # x_1 = 0 in w, so the continuity residual is F(x_0, u_0): θ̇ grows by u·dt/J = +0.05
     assert residual[1] == pytest.approx(0.05, rel=1e-9)
+
+
+def test_parameter_buffers_filled_in_place_give_the_same_steps(mpc_solver):
+    """The control law fills the solver's parameter views and passes them back (no copy):
+    the same plans as passing separate arrays, tick after tick."""
+    rng = np.random.default_rng(12)
+    by_copy, in_place = mpc_solver(RTI, S1), mpc_solver(RTI, S1)
+    theta_ref_v, tau_h_v, m_v = in_place.parameter_buffers
+    assert theta_ref_v.shape == (N + 1,) and tau_h_v.shape == m_v.shape == (N,)
+    for _ in range(30):
+        theta, theta_dot, theta_ref, tau_h, m = random_instance(rng, RTI)
+        a = by_copy.step(theta, theta_dot, theta_ref, tau_h, m)
+        theta_ref_v[:], tau_h_v[:], m_v[:] = theta_ref, tau_h, m
+        b = in_place.step(theta, theta_dot, theta_ref_v, tau_h_v, m_v)
+        assert a.status == b.status
+        if a.ok:
+            assert a.tau_e == b.tau_e and np.array_equal(a.u_plan, b.u_plan)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from kneeaan.errors import DataError
 from kneeaan.trajectory import HaltingReference, HaltingSettings, SinusoidReference
 
 DT = 0.002
@@ -118,3 +119,20 @@ def test_settings_validated():
         SinusoidReference(frequency_hz=0)
     with pytest.raises(ValidationError):
         HaltingSettings(enabled=True, rth=0.4)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_reference_fills_a_callers_theta_buffer(compiled, mpc_cache_dir):
+    ref = SinusoidReference()
+    settings = HaltingSettings(enabled=True, r_th=0.5)
+    own = HaltingReference(ref, 21, 0.01, settings)
+    buffer = np.zeros(21)
+    theirs = HaltingReference(ref, 21, 0.01, settings, theta_ref_out=buffer,
+                              compiled=compiled, cache_dir=mpc_cache_dir)
+    assert theirs.theta_ref is buffer
+    for k in range(900):
+        mu_s = _mu_s_schedule(k)
+        assert theirs.advance(DT, mu_s) == own.advance(DT, mu_s)
+        np.testing.assert_allclose(buffer, own.theta_ref, rtol=0, atol=1e-12)
+    with pytest.raises(DataError, match="theta_ref_out"):
+        HaltingReference(ref, 21, 0.01, theta_ref_out=np.zeros(20))

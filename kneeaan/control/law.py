@@ -275,8 +275,14 @@ class ControlLaw:
         self._n = n
         self._interval_s = cfg.mpc.dt_s
         self._offsets = np.arange(n + 1) * self._interval_s
-        self._tau_h_h = np.zeros(n)
-        self._mode_weight_h = np.ones(n)
+        # the MPC's horizon inputs live in its parameter vector: the kernels fill them in
+        # place and the solver copies nothing (without an MPC: plain arrays)
+        if solver is not None:
+            self._theta_ref_h, self._tau_h_h, self._mode_weight_h = solver.parameter_buffers
+        else:
+            self._theta_ref_h, self._tau_h_h = np.zeros(n + 1), np.zeros(n)
+            self._mode_weight_h = np.empty(n)
+        self._mode_weight_h.fill(1.0)
         self._m_ramp = np.empty(n)
         rise = cfg.mode_weight_rise_per_s
         # how much m may rise from now to each interval start: rise · t_k (constant)
@@ -294,11 +300,9 @@ class ControlLaw:
         self._predictor = (
             HorizonPredictor(cfg.hte, int(self._hte_index[-1]) + 1, tick_s,
                              HorizonSettings(strategy=cfg.horizon_prediction),
-                             sample_ticks=self._hte_index, compiled=True)
+                             sample_ticks=self._hte_index, out=self._tau_h_h, compiled=True)
             if cfg.hte is not None else None
         )
-        if self._predictor is not None:
-            self._tau_h_h = self._predictor.tau_h_hat  # the predictor fills it in place
         self._fla = ModeDetector(cfg.p_a, cfg.p_s, horizon_steps=n, compiled=True)
         self._safety = SafetySupervisor(cfg.safety, cfg.soft_start_s,
                                         emg_rate_hz=cfg.emg_rate_hz,
@@ -306,7 +310,8 @@ class ControlLaw:
         self._faults = cfg.faults
         self._events: list[tuple[float, str, str]] = []
         self._set_href(HaltingReference(cfg.reference, n + 1, self._interval_s,
-                                        self._halting_settings(), compiled=True))
+                                        self._halting_settings(),
+                                        theta_ref_out=self._theta_ref_h, compiled=True))
         self._started = False
         self._t_last = 0.0
         self._mu_s_last = 0.0
@@ -429,7 +434,8 @@ class ControlLaw:
         """Switch to a new reference (a new trial segment) whose clock starts at ``t_start_s``
         on the session clock (the next tick advances it by one period)."""
         self._set_href(HaltingReference(reference, self._n + 1, self._interval_s,
-                                        self._halting_settings(), compiled=True))
+                                        self._halting_settings(),
+                                        theta_ref_out=self._theta_ref_h, compiled=True))
         self._href.reset(self._t_last - t_start_s)
         self._event(t_start_s, "reference",
                     f"reference offset={reference.offset_rad:g} rad amplitude="

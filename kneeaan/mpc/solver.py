@@ -258,6 +258,14 @@ class MpcSolver:
         return cls(settings, params, engine, libraries=paths)
 
     @property
+    def parameter_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Writable views ``(theta_ref (N+1,), tau_h_hat (N,), mode_weight (N,))`` of the
+        solver's parameter vector. A caller that fills them in place (the control law's
+        kernels write straight into them) and passes them to :meth:`step` saves the
+        copies."""
+        return self._p_theta_ref, self._p_tau_h, self._p_mode_weight
+
+    @property
     def backend(self) -> str:
         """``"compiled"`` or ``"interpreted"``."""
         return self._engine.backend
@@ -297,10 +305,15 @@ class MpcSolver:
         p = self._p
         p[0] = theta
         p[1] = theta_dot
-        self._p_theta_ref[:] = theta_ref
-        self._p_tau_h[:] = tau_h_hat
-        self._p_mode_weight[:] = mode_weight
+        # a caller that fills parameter_buffers in place passes them back: nothing to copy
+        if theta_ref is not self._p_theta_ref:
+            self._p_theta_ref[:] = theta_ref
+        if tau_h_hat is not self._p_tau_h:
+            self._p_tau_h[:] = tau_h_hat
+        if mode_weight is not self._p_mode_weight:
+            self._p_mode_weight[:] = mode_weight
         t0 = perf_counter()
+        info = None  # the result set's info as Python floats, once read
         source = self._current
         if source is None or self._ticks_since_good >= self._cold_restart_after:
             # after build/reset, or a warm start that failed cold_restart_after times in a
@@ -312,10 +325,11 @@ class MpcSolver:
             target = 1 - source
             if self._try_hard:
                 rc = self._hard[source][shift]()
-                info = self._sets[target].info
+                info = self._sets[target].info.tolist()  # Python floats: one conversion
                 if not (rc == 0 and info[INFO_DUAL_RATIO] <= 1.0
                         and info[INFO_QP_VIOLATION] <= self._violation_tol):
                     rc, target = self._fallback(source, shift, SOFT)
+                    info = None
             else:
                 rc, target = self._fallback(source, shift, SOFT)
             iterations, converged = 1, True
@@ -324,7 +338,8 @@ class MpcSolver:
         solve_time = perf_counter() - t0
 
         out = self._sets[target]
-        info = out.info.tolist()
+        if info is None:
+            info = out.info.tolist()
         if rc != 0:
             status = MpcStatus.QP_FAILURE
         elif not math.isfinite(info[INFO_PROBE]):
