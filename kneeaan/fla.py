@@ -177,18 +177,24 @@ def assistance_mode(tau_h_hat, theta_dot_ref, *, p_a: float = 0.5, p_s: float = 
     return AssistanceMode(mu_a=mu_a, mu_s=mu_s, mode_weight=m)
 
 
-def fla_function(membership: MembershipSettings, horizon_steps: int) -> ca.Function:
+def fla_function(membership: MembershipSettings, horizon_steps: int,
+                 rise_offsets: tuple[float, ...] | None = None) -> ca.Function:
     """The FLA over a horizon as a casadi Function (generated to C for the control loop).
 
-    ``fla_horizon(tau_h_hat[N], theta_dot_ref[N], penalties[2]) -> (mu_a[N], mu_s[N], m[N])``
-    with ``penalties = (pA, pS)``: the same equations and clipping as
-    :func:`assistance_mode` (τ̂h in N·m, θ̇r in rad/s). A clip that meets NaN keeps it
-    (as numpy's ``minimum``/``maximum`` do; C's ``fmin`` would drop it).
+    ``fla_horizon(tau_h_hat[N], theta_dot_ref[N], penalties[2], m_cap[1])
+    -> (mu_a[N], mu_s[N], m[N])`` with ``penalties = (pA, pS)``: the same equations and
+    clipping as :func:`assistance_mode` (τ̂h in N·m, θ̇r in rad/s). A clip that meets NaN
+    keeps it (as numpy's ``minimum``/``maximum`` do; C's ``fmin`` would drop it).
+
+    With ``rise_offsets`` (r_j, how much m may rise from now to horizon step j) m is rate
+    limited as :class:`ModeDetector` documents: ``m_now = min(m_0, m_cap)``,
+    ``m_j ← min(m_j, m_now + r_j)``; without, ``m_cap`` is ignored.
     """
     n = int(horizon_steps)
     tau = ca.SX.sym("tau_h_hat", n)
     vel = ca.SX.sym("theta_dot_ref", n)
     penalties = ca.SX.sym("penalties", 2)
+    m_cap = ca.SX.sym("m_cap", 1)
     mf = membership
 
     def sigmoid(member: Sigmoid, x):
@@ -205,17 +211,22 @@ def fla_function(membership: MembershipSettings, horizon_steps: int) -> ca.Funct
     mu_s = ca.if_else(mu_s > 1.0, 1.0, mu_s)
     m = 1.0 - (penalties[0] * mu_a + penalties[1] * mu_s)
     m = ca.if_else(m < 0.0, 0.0, m)
-    return ca.Function("fla_horizon", [tau, vel, penalties], [mu_a, mu_s, m],
-                       ["tau_h_hat", "theta_dot_ref", "penalties"], ["mu_a", "mu_s", "m"])
+    if rise_offsets is not None:
+        m_now = ca.if_else(m_cap < m[0], m_cap, m[0])  # Python's min(m_0, m_cap)
+        ceiling = m_now + ca.DM(rise_offsets)
+        m = ca.if_else(ceiling < m, ceiling, m)
+    return ca.Function("fla_horizon", [tau, vel, penalties, m_cap], [mu_a, mu_s, m],
+                       ["tau_h_hat", "theta_dot_ref", "penalties", "m_cap"],
+                       ["mu_a", "mu_s", "m"])
 
 
 @functools.lru_cache(maxsize=16)
 def _fla_kernel(membership: MembershipSettings, horizon_steps: int,
-                cache_dir: Path | str | None):
+                rise_offsets: tuple[float, ...] | None, cache_dir: Path | str | None):
     """The compiled :func:`fla_function`, built once per process and shape, or None
     without a C compiler."""
     built = codegen.build_functions(
-        {"kneeaan_fla": [fla_function(membership, horizon_steps)]},
+        {"kneeaan_fla": [fla_function(membership, horizon_steps, rise_offsets)]},
         {"kernel": "fla_horizon", "horizon_steps": horizon_steps}, KERNEL_FLAGS, cache_dir)
     return None if built is None else built[0]["fla_horizon"]
 
@@ -238,6 +249,11 @@ class ModeDetector:
     membership : MembershipSettings
     horizon_steps : int
         Length N of the horizon arrays :meth:`evaluate_horizon` fills.
+    rise_offsets : array_like, shape (N,), optional
+        Rate limit of m over the horizon (the `safe` preset's): m may fall at once but rise
+        at most ``rise_offsets[j]`` from now to step j (0 at j = 0, e.g. ``rise·t_j``), and
+        not above :attr:`m_cap` now: ``m_now = min(m_0, m_cap)``,
+        ``m_j ← min(m_j, m_now + rise_offsets[j])``. Default: no limit.
     compiled : bool
         Evaluate the horizon with the FLA generated to C (:func:`fla_function`, compiled
         once and cached like the MPC): one foreign call instead of ~13 numpy calls, for the
@@ -249,11 +265,15 @@ class ModeDetector:
     ----------
     mu_a, mu_s, mode_weight : ndarray, shape (N,)
         Outputs of the last :meth:`evaluate_horizon`.
+    m_cap : ndarray, shape (1,)
+        With ``rise_offsets``: the largest m allowed now, set by the caller before each
+        horizon evaluation (e.g. the last m plus the rise allowed since), 1.
     """
 
     def __init__(self, p_a: float = 0.5, p_s: float = 1.0,
                  membership: MembershipSettings = PAPER_MEMBERSHIP, horizon_steps: int = 1,
-                 *, compiled: bool = False, cache_dir: Path | str | None = None):
+                 *, rise_offsets=None, compiled: bool = False,
+                 cache_dir: Path | str | None = None):
         _check_penalties(p_a, p_s)
         self.membership = membership
         self.horizon_steps = n = int(horizon_steps)
@@ -288,14 +308,23 @@ class ModeDetector:
         self.mode_weight = np.empty(n)
         self._penalties = np.zeros(2)
         self.set_penalties(p_a, p_s)
+        self.m_cap = np.full(1, np.inf)
+        self._rise = None
+        if rise_offsets is not None:
+            self._rise = np.array(rise_offsets, dtype=float)
+            if self._rise.shape != (n,) or not np.isfinite(self._rise).all():
+                raise ConfigError(f"rise_offsets must be {n} finite values, got "
+                                  f"{rise_offsets!r}")
+            self._ceiling = np.empty(n)
         self._kernel = None
         if compiled:
-            self._kernel = _fla_kernel(membership, n, cache_dir)
+            rise = None if self._rise is None else tuple(self._rise.tolist())
+            self._kernel = _fla_kernel(membership, n, rise, cache_dir)
             if self._kernel is not None:
                 self._tau_in = np.zeros(n)
                 self._vel_in = np.zeros(n)
                 self._kernel_call = self._kernel.bind(
-                    [self._tau_in, self._vel_in, self._penalties],
+                    [self._tau_in, self._vel_in, self._penalties, self.m_cap],
                     [self.mu_a, self.mu_s, self.mode_weight])
 
     @property
@@ -365,7 +394,7 @@ class ModeDetector:
                                   f"({n},), got {a.dtype} {a.shape}")
         out = self.mode_weight if mode_weight is None else mode_weight
         if self._kernel is not None:
-            return self._kernel.bind([tau_h_hat, theta_dot_ref, self._penalties],
+            return self._kernel.bind([tau_h_hat, theta_dot_ref, self._penalties, self.m_cap],
                                      [self.mu_a, self.mu_s, out])
 
         def evaluate() -> None:
@@ -394,4 +423,8 @@ class ModeDetector:
         np.dot(self._penalties, self._mu, out=m)
         np.subtract(self._ones[0], m, out=m)
         np.maximum(m, self._zeros_n, out=m)
+        if self._rise is not None:
+            m_now = min(float(m[0]), float(self.m_cap[0]))
+            np.add(self._rise, m_now, out=self._ceiling)
+            np.minimum(m, self._ceiling, out=m)
         return m

@@ -182,3 +182,30 @@ def test_compiled_kernel_bound_to_loop_buffers(mpc_cache_dir):
         assert np.isnan(m_out[5]) and np.isnan(det.mu_a[5])
     with pytest.raises(ConfigError, match="contiguous float64"):
         det.bind(np.zeros(n + 1), vel)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_rate_limited_mode_weight(compiled, mpc_cache_dir):
+    """rise_offsets: m may fall at once but rise at most r_j by step j, and not above
+    m_cap now: m_j = min(m_fla_j, min(m_fla_0, m_cap) + r_j)."""
+    n = 20
+    rise = 0.1 * np.arange(n) * 0.01  # 0.1 per second over 10 ms steps
+    det = ModeDetector(0.5, 1.0, horizon_steps=n, rise_offsets=rise, compiled=compiled,
+                       cache_dir=mpc_cache_dir)
+    rng = np.random.default_rng(8)
+    tau, vel, m_out = np.zeros(n), np.zeros(n), np.zeros(n)
+    call = det.bind(tau, vel, m_out)
+    limited = 0
+    for _ in range(50):
+        tau[:] = rng.uniform(-10, 10) + rng.normal(0, 3, n)
+        vel[:] = rng.uniform(-1, 1) + rng.normal(0, 0.2, n)
+        cap = rng.uniform(0.0, 1.2)
+        det.m_cap[0] = cap
+        call()
+        free = assistance_mode(tau, vel).mode_weight
+        expected = np.minimum(free, min(free[0], cap) + rise)
+        np.testing.assert_allclose(m_out, expected, rtol=0, atol=1e-12)
+        limited += int((expected < free - 1e-9).any())
+    assert limited > 10  # the limit acted in many of the draws
+    with pytest.raises(ConfigError, match="rise_offsets"):
+        ModeDetector(horizon_steps=n, rise_offsets=rise[:-1])

@@ -303,7 +303,10 @@ class ControlLaw:
                              sample_ticks=self._hte_index, out=self._tau_h_h, compiled=True)
             if cfg.hte is not None else None
         )
-        self._fla = ModeDetector(cfg.p_a, cfg.p_s, horizon_steps=n, compiled=True)
+        # in aan mode the FLA's kernel also limits m's rise (the safe preset's)
+        self._fla = ModeDetector(
+            cfg.p_a, cfg.p_s, horizon_steps=n, compiled=True,
+            rise_offsets=self._m_rise if cfg.mode == "aan" else None)
         self._safety = SafetySupervisor(cfg.safety, cfg.soft_start_s,
                                         emg_rate_hz=cfg.emg_rate_hz,
                                         n_emg_channels=cfg.n_emg_channels)
@@ -566,9 +569,14 @@ class ControlLaw:
         theta_dot_ref = float(href.theta_dot_ref[0])
 
         # 3. FLA → μA, μS, m over the horizon (fed the velocity the reference would have had)
+        # in aan mode m may fall at once but rise at most `rise` per second, over the
+        # horizon too: the FLA applies the limit (m_cap, its rise_offsets)
+        rise = cfg.mode_weight_rise_per_s if self.mode == "aan" else None
+        fla = self._fla
         if hte_on:
+            if rise is not None:
+                fla.m_cap[0] = self._m_last + rise * dt
             self._fla_horizon()  # μA, μS over the horizon; m into _mode_weight_h
-            fla = self._fla
             mu_a = float(fla.mu_a[0])
             mu_s = float(fla.mu_s[0])
         else:
@@ -576,12 +584,10 @@ class ControlLaw:
         if self.mode == "aan":
             if not hte_on:
                 self._mode_weight_h.fill(1.0)
-            rise = cfg.mode_weight_rise_per_s
-            if rise is not None:
-                # m may fall at once but rise at most `rise` per second, over the horizon too
-                m_now = min(self._mode_weight_h[0], self._m_last + rise * dt)
-                np.add(self._m_rise, m_now, out=self._m_ramp)
-                np.minimum(self._mode_weight_h, self._m_ramp, out=self._mode_weight_h)
+                if rise is not None:
+                    m_now = min(1.0, self._m_last + rise * dt)
+                    np.add(self._m_rise, m_now, out=self._m_ramp)
+                    np.minimum(self._mode_weight_h, self._m_ramp, out=self._mode_weight_h)
             self._m_last = float(self._mode_weight_h[0])
         elif self._uses_mpc:
             self._mode_weight_h.fill(fixed_mode_weight(self.mode, self._p_a, self._p_s))
