@@ -450,6 +450,7 @@ class RealtimeLoop:
         nan = float("nan")
 
         record = np.zeros((), RECORD_DTYPE)
+        supervisor_beat = status["supervisor_beat_ns"]  # a view: read once per tick
         feedback = actuator.read()
         t_s = feedback.t_s
         law.start(feedback)
@@ -481,7 +482,7 @@ class RealtimeLoop:
                 if len(commands):
                     self._handle_commands(t_s)
                     self._forward_law_events()  # stamped at the previous tick: before this one's
-                if start_ns - int(status["supervisor_beat_ns"][0]) > heartbeat_timeout_ns:
+                if start_ns - int(supervisor_beat[0]) > heartbeat_timeout_ns:
                     if not heartbeat_lost:
                         heartbeat_lost = True
                         self.heartbeat_lost_tick = tick
