@@ -3,8 +3,9 @@
 Runs ``ControlLaw`` on the simulator with a virtual subject calibrated with its ground truth
 (HTE coefficients of the subject, lead = electromechanical delay − causal envelope delay)
 in the five conditions and prints, per condition and movement phase: median tracking error,
-R_h, RMS μA/μS, mean/RMS τe and safety events; then the compute time of ``law.tick``
-(p50/p99/p99.9/max, µs) per condition and over all ticks, and its share without the MPC.
+R_h, RMS μA/μS, mean/RMS τe and safety events; then the compute time of ``law.control``
+(the tick's critical path, as ``run_closed_loop`` records it; p50/p99/p99.9/max, µs) per
+condition and over all ticks, and its share without the MPC.
 
 Usage::
 
