@@ -366,23 +366,8 @@ class SignalMonitor:
         self._count = min(n, self._count + k)
 
     def update(self, chunk, t_s: float, *, stale: bool = False) -> int:
-        """Add one chunk of raw samples and return the current fault bits
-        (:meth:`screen` then :meth:`observe`).
-
-        Parameters
-        ----------
-        chunk : ndarray, shape (k, n_channels)
-            New raw EMG, mV (``k`` may be 0).
-        t_s : float
-            Current time (tick time), s; used for staleness only.
-        stale : bool
-            The source itself reports a stale stream.
-
-        Returns
-        -------
-        int
-            Union of :class:`SignalFault` bits over all channels (0 when clean).
-        """
+        """Add one chunk of raw samples (:meth:`screen` then :meth:`observe`, same
+        parameters) and return the current fault bits (int, 0 when clean)."""
         self.screen(chunk, t_s, stale=stale)
         self.observe()
         return self.status
@@ -391,9 +376,9 @@ class SignalMonitor:
         """The checks a chunk needs before its samples are used: non-finite samples and
         staleness; the window bits are those of the last :meth:`observe`.
 
-        The control loop screens before the torque command and calls :meth:`observe`
-        after it, so the window pass is not part of the tick's latency (its verdict then
-        counts from the next tick, within ``check_interval_s`` as before).
+        Split from :meth:`observe` so that a chunk's own verdict (may its samples be
+        filtered?) is known before the window pass; the control law runs both after the
+        torque command, for the next tick (docs/control.md).
 
         Parameters
         ----------
