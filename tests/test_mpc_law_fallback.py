@@ -18,17 +18,18 @@ def test_qp_failures_fall_back_on_the_plan_without_a_cold_reset():
     law = ControlLaw.from_config(truth_config("paper", mpc={"qp_max_iter_tick": 2}))
     solver = law._solver
     results, resets = [], []
-    step, reset = solver.step, solver.reset
+    solve, reset = solver.solve, solver.reset
 
-    def recording_step(*args, **kwargs):
-        results.append(step(*args, **kwargs))
-        return results[-1]
+    def recording_solve(*args, **kwargs):
+        tau_e = solve(*args, **kwargs)  # the law's tick calls solve, the warm-up step
+        results.append(solver.result())
+        return tau_e
 
     def recording_reset():
         resets.append(len(results))
         reset()
 
-    solver.step, solver.reset = recording_step, recording_reset
+    solver.solve, solver.reset = recording_solve, recording_reset
     run = run_law(law, "ER", 2.2)
     # results[0] is the warm-up solve of law.start; results[i] belongs to tick i - 1
     ticks = results[1:]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from kneeaan.compiled import codegen
-from kneeaan.errors import ConfigError
+from kneeaan.errors import ConfigError, SolverError
 from kneeaan.model import KneeParams
 from kneeaan.mpc import MpcSettings, MpcSolver, MpcStatus, ReferenceSolver
 from kneeaan.mpc.ocp import OcpStructure, build_ocp
@@ -214,3 +214,35 @@ def test_parameter_buffers_filled_in_place_give_the_same_steps(mpc_solver):
         assert a.status == b.status
         if a.ok:
             assert a.tau_e == b.tau_e and np.array_equal(a.u_plan, b.u_plan)
+
+
+def test_solve_then_result_is_step_and_a_failure_keeps_the_unbuilt_good_plan(mpc_solver):
+    """``solve`` (the tick's critical part) + ``result`` (after the command) = ``step``;
+    a failure after good solves whose results were never built still reports the last
+    good plan, as ``step`` does."""
+    ref = SinusoidReference()
+    offsets = np.arange(N + 1) * RTI.dt_s
+    one, two = mpc_solver(RTI, S1), mpc_solver(RTI, S1)
+    with pytest.raises(SolverError, match="no MPC step"):
+        two.result()
+    plans = []
+    for k in range(6):
+        args = (0.2 + 0.01 * k, 0.1, ref.theta(0.002 * k + offsets), np.zeros(N), np.ones(N))
+        a = one.step(*args)
+        tau = two.solve(*args)
+        assert tau == a.tau_e and two.last_status is a.status
+        if k % 2:  # every other result is never asked for
+            b = two.result()
+            assert b is two.result()  # built once
+            assert np.array_equal(b.u_plan, a.u_plan) and b.cost == a.cost
+        plans.append(a.u_plan)
+    bad_args = (math.nan, 0.0, ref.theta(0.02 + offsets), np.zeros(N), np.ones(N))
+    bad_a = one.step(*bad_args)
+    assert math.isnan(two.solve(*bad_args)) and two.last_status is MpcStatus.NONFINITE
+    bad_b = two.result()
+    assert bad_b.status is bad_a.status and np.array_equal(bad_b.u_plan, plans[-1])
+    assert np.array_equal(bad_a.u_plan, plans[-1])
+    # three more failures: a cold restart reuses a set, the last good plan survives it
+    for _ in range(4):
+        two.solve(*bad_args)
+    assert np.array_equal(two.result().u_plan, plans[-1])

@@ -55,6 +55,7 @@ _TICK_FLOATS = ("t", "theta", "theta_dot", "theta_ref", "theta_dot_ref", "ref_ph
                 "tau_e_measured", "tau_h_hat", "mu_a", "mu_s", "mode_weight", "cost",
                 "solve_time")
 _TICK_FLOATS_OFFSET = RECORD_DTYPE.fields[_TICK_FLOATS[0]][1]
+_COST_INDEX = _TICK_FLOATS.index("cost")
 _TICK_FLOATS_CONTIGUOUS = all(
     RECORD_DTYPE.fields[name] == (np.dtype(np.float64), _TICK_FLOATS_OFFSET + 8 * i)
     for i, name in enumerate(_TICK_FLOATS))
@@ -598,16 +599,19 @@ class ControlLaw:
         # 4. MPC (or PD) → τe
         cost = math.nan
         solve_time = 0.0
+        mpc_used = False
         if not state_ok or sup.stopping:
             tau_law = 0.0
         elif self._uses_mpc:
-            result = self._solver.step(theta, theta_dot, href.theta_ref, self._tau_h_h,
-                                       self._mode_weight_h)
-            solve_time = result.solve_time_s
-            ok = bool(result.ok) and math.isfinite(result.tau_e)
+            solver = self._solver
+            # the first move only: the plan and cost are packaged after the command
+            tau_mpc = solver.solve(theta, theta_dot, href.theta_ref, self._tau_h_h,
+                                   self._mode_weight_h)
+            solve_time = solver.last_solve_time_s
+            ok = math.isfinite(tau_mpc)  # NaN unless the step succeeded
             detail = ""  # the event text, built only when the step is not used
             if not ok:
-                detail = f"solver status {result.status!r}"
+                detail = f"solver status {solver.last_status!r}"
             if self._faults and self._fault_active("solver-failure", t):
                 ok, detail = False, "injected solver failure"
             budget = cfg.safety.solve_budget_s
@@ -617,9 +621,8 @@ class ControlLaw:
             elif overrun:
                 detail = f"solve took {solve_time * 1e3:.3f} ms"
             if sup.check_solver(t, ok, overrun, detail):
-                tau_law = float(result.tau_e)
-                cost = float(result.cost)
-                self._plan[:] = result.u_plan
+                tau_law = tau_mpc
+                mpc_used = True  # complete_tick takes its plan (fallback) and cost (record)
                 self._plan_t = t
                 self._have_plan = True
             else:
@@ -642,10 +645,10 @@ class ControlLaw:
         if sup.emg_flagged:
             flags |= Flag.EMG_FAULT
 
-        row = (t, theta, theta_dot, theta_ref, theta_dot_ref, href.phase, tau_e,
+        row = [t, theta, theta_dot, theta_ref, theta_dot_ref, href.phase, tau_e,
                feedback.tau_e_measured, tau_h_hat, mu_a, mu_s, self._mode_weight_h[0], cost,
-               solve_time)
-        self._pending_record = (out, views, row, int(flags), t)
+               solve_time]
+        self._pending_record = (out, views, row, int(flags), t, mpc_used)
         return tau_e
 
     def complete_tick(self, emg: EmgChunk) -> None:
@@ -667,7 +670,11 @@ class ControlLaw:
         if pending is None:
             return
         self._pending_record = None
-        out, views, row, flags, t = pending
+        out, views, row, flags, t, mpc_used = pending
+        if mpc_used:
+            result = self._solver.result()
+            row[_COST_INDEX] = result.cost
+            self._plan[:] = result.u_plan  # the shifted plan a failed step falls back to
         env = self._envelope.latest  # the envelope this tick's τ̂h came from
         n_raw = emg.samples_mv.shape[0]
         k_raw = n_raw if n_raw <= MAX_EMG_PER_TICK else MAX_EMG_PER_TICK

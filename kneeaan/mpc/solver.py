@@ -274,14 +274,19 @@ class MpcSolver:
         """Forget the warm start: the next step is converged from a cold start."""
         self._current: int | None = None
         self._good: MpcResult | None = None
+        # (status, iterations, solve time) of the last good solve, whose result is built
+        # from set _current on demand (None: _good is up to date)
+        self._good_pending: tuple | None = None
         self._ticks_since_good = 0
         self._try_hard = True
+        self._last: tuple | None = None  # the last solve, for result()
+        self._last_result: MpcResult | None = None
 
     # ------------------------------------------------------------------ per tick
     def step(self, theta: float, theta_dot: float, theta_ref: np.ndarray,
              tau_h_hat: np.ndarray, mode_weight: np.ndarray, *,
              shift: bool = True) -> MpcResult:
-        """Solve the MPC for the current measurement.
+        """Solve the MPC for the current measurement (:meth:`solve`, then :meth:`result`).
 
         Parameters
         ----------
@@ -302,6 +307,24 @@ class MpcSolver:
         -------
         MpcResult
         """
+        self.solve(theta, theta_dot, theta_ref, tau_h_hat, mode_weight, shift=shift)
+        return self.result()
+
+    def solve(self, theta: float, theta_dot: float, theta_ref: np.ndarray,
+              tau_h_hat: np.ndarray, mode_weight: np.ndarray, *, shift: bool = True) -> float:
+        """The part of :meth:`step` a control tick waits for: solve, return the first move.
+
+        Same parameters as :meth:`step`. :meth:`result` packages this solve (plan, cost,
+        status) afterwards — the control law asks for it after the torque command — and
+        stays valid until the next solve. :attr:`last_status` and
+        :attr:`last_solve_time_s` are set at once.
+
+        Returns
+        -------
+        float
+            τe to apply, N·m; NaN when the step failed (``result()`` says why and carries
+            the last good plan).
+        """
         p = self._p
         p[0] = theta
         p[1] = theta_dot
@@ -318,6 +341,7 @@ class MpcSolver:
         if source is None or self._ticks_since_good >= self._cold_restart_after:
             # after build/reset, or a warm start that failed cold_restart_after times in a
             # row; the cold solve overwrites set 0: until it succeeds there is no warm start
+            self._good_result()  # keep the last good plan before its set is reused
             self._current = None
             rc, target, iterations, converged = self._cold_solve(theta, theta_dot)
         elif self._rti:
@@ -350,17 +374,63 @@ class MpcSolver:
             status = MpcStatus.MAX_ITERATIONS
         else:
             status = MpcStatus.OK
+        self._last = (status, iterations, solve_time, info, target)
+        self._last_result = None
         if status is MpcStatus.OK or status is MpcStatus.MAX_ITERATIONS:
             self._current = target
+            self._good_pending = (status, iterations, solve_time)
+            self._ticks_since_good = 0
+            return out.w_new.item(2)
+        self._ticks_since_good += 1
+        return math.nan
+
+    @property
+    def last_status(self) -> MpcStatus:
+        """Status of the last :meth:`solve`."""
+        if self._last is None:
+            raise SolverError("no MPC step has been solved yet")
+        return self._last[0]
+
+    @property
+    def last_solve_time_s(self) -> float:
+        """Wall-clock time of the last :meth:`solve`, s."""
+        if self._last is None:
+            raise SolverError("no MPC step has been solved yet")
+        return self._last[2]
+
+    def result(self) -> MpcResult:
+        """The typed result of the last :meth:`solve` (built once, then the same object).
+
+        Raises
+        ------
+        SolverError
+            Before the first solve.
+        """
+        if self._last_result is not None:
+            return self._last_result
+        if self._last is None:
+            raise SolverError("no MPC step has been solved yet")
+        status, iterations, solve_time, info, target = self._last
+        if status is MpcStatus.OK or status is MpcStatus.MAX_ITERATIONS:
+            result = self._good_result()
+        else:
+            result = self._failed(status, iterations, solve_time, info)
+        self._last_result = result
+        return result
+
+    def _good_result(self) -> MpcResult | None:
+        """The last good solve's result (set ``_current``), built on first demand."""
+        if self._good_pending is not None:
+            status, iterations, solve_time = self._good_pending
+            self._good_pending = None
+            out = self._sets[self._current]
+            info = out.info.tolist()
             w = out.w_new.copy()
-            result = MpcResult(
+            self._good = MpcResult(
                 w.item(2), status, iterations, solve_time, info[INFO_COST],
                 w[0::STAGE], w[1::STAGE], w[2:self._u_end:STAGE], 0.0, self._dt_s,
                 info[INFO_MAX_SLACK], info[INFO_QP_VIOLATION])
-            self._good = result
-            self._ticks_since_good = 0
-            return result
-        return self._failed(status, iterations, solve_time, info)
+        return self._good
 
     def _cold_solve(self, theta: float, theta_dot: float) -> tuple[int, int, int, bool]:
         """Converge from the cold guess (``first_solve_iterations``, ``qp_max_iter``)."""
@@ -436,10 +506,9 @@ class MpcSolver:
     def _failed(self, status: MpcStatus, iterations: int, solve_time: float,
                 info: list[float]) -> MpcResult:
         """A failed step: NaN torque, the last good plan and its age (never silent)."""
-        self._ticks_since_good += 1
         qp_violation = info[INFO_QP_VIOLATION] if status is not MpcStatus.QP_FAILURE \
             else math.nan
-        good = self._good
+        good = self._good_result()
         if good is None:
             empty = self._empty
             return MpcResult(math.nan, status, iterations, solve_time, math.nan, empty, empty,
