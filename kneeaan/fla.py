@@ -36,9 +36,6 @@ from kneeaan.compiled import codegen
 from kneeaan.config import FrozenModel
 from kneeaan.errors import ConfigError
 
-#: Flags for the FLA kernel: IEEE semantics kept (NaN in gives NaN out), plain -O2 suffices.
-KERNEL_FLAGS = ("-O2", "-fPIC", "-shared")
-
 
 class Sigmoid(FrozenModel):
     """Sigmoidal membership ``1 / (1 + exp(−a·(x − c)))``.
@@ -225,10 +222,8 @@ def _fla_kernel(membership: MembershipSettings, horizon_steps: int,
                 rise_offsets: tuple[float, ...] | None, cache_dir: Path | str | None):
     """The compiled :func:`fla_function`, built once per process and shape, or None
     without a C compiler."""
-    built = codegen.build_functions(
-        {"kneeaan_fla": [fla_function(membership, horizon_steps, rise_offsets)]},
-        {"kernel": "fla_horizon", "horizon_steps": horizon_steps}, KERNEL_FLAGS, cache_dir)
-    return None if built is None else built[0]["fla_horizon"]
+    return codegen.build_kernel(fla_function(membership, horizon_steps, rise_offsets),
+                                "kneeaan_fla", cache_dir)
 
 
 def _sigmoid(z: float) -> float:

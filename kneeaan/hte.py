@@ -250,10 +250,6 @@ class HorizonSettings(FrozenModel):
     clip_nm: float | None = Field(None, gt=0, description="prediction limit, N·m")
 
 
-#: Flags for the predictor kernel: IEEE semantics kept (NaN in gives NaN out).
-KERNEL_FLAGS = ("-O2", "-fPIC", "-shared")
-
-
 def predictor_function(horizon_steps: int, known: int, lead_ticks: int,
                        slope_weights: np.ndarray | None, ramp_s: np.ndarray,
                        cap: int, sample_ticks: tuple[int, ...] | None = None) -> ca.Function:
@@ -292,12 +288,12 @@ def _predictor_kernel(horizon_steps: int, known: int, lead_ticks: int,
                       slope_weights: tuple[float, ...] | None, ramp_s: tuple[float, ...],
                       cap: int, sample_ticks: tuple[int, ...] | None,
                       cache_dir: Path | str | None):
+    """The compiled :func:`predictor_function`, built once per process and shape, or None
+    without a C compiler."""
     fn = predictor_function(horizon_steps, known, lead_ticks,
                             None if slope_weights is None else np.array(slope_weights),
                             np.array(ramp_s), cap, sample_ticks)
-    built = codegen.build_functions({"kneeaan_hte": [fn]}, {"kernel": "hte_horizon"},
-                                    KERNEL_FLAGS, cache_dir)
-    return None if built is None else built[0]["hte_horizon"]
+    return codegen.build_kernel(fn, "kneeaan_hte", cache_dir)
 
 
 class HorizonPredictor:

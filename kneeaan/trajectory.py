@@ -19,9 +19,6 @@ from kneeaan.compiled import codegen
 from kneeaan.config import FrozenModel
 from kneeaan.errors import DataError
 
-#: Flags for the reference kernel: IEEE semantics kept, plain -O2 suffices.
-KERNEL_FLAGS = ("-O2", "-fPIC", "-shared")
-
 
 class SinusoidReference(FrozenModel):
     """The paper's sinusoidal knee reference.
@@ -126,10 +123,7 @@ def reference_function(horizon_points: int, dt_s: float) -> ca.Function:
 def _reference_kernel(n: int, dt_s: float, cache_dir: Path | str | None):
     """The compiled :func:`reference_function`, built once per process and shape (a new
     trial segment inside the loop only binds its buffers), or None without a compiler."""
-    built = codegen.build_functions({"kneeaan_reference": [reference_function(n, dt_s)]},
-                                    {"kernel": "reference_horizon", "points": n, "dt_s": dt_s},
-                                    KERNEL_FLAGS, cache_dir)
-    return None if built is None else built[0]["reference_horizon"]
+    return codegen.build_kernel(reference_function(n, dt_s), "kneeaan_reference", cache_dir)
 
 
 class HaltingReference:

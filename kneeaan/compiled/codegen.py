@@ -2,7 +2,7 @@
 
 Each library is one generated C file holding several casadi Functions; missing libraries
 are compiled concurrently (one compiler process each). The MPC's SQP steps and the loop's
-small kernels (the FLA over the horizon) are built this way.
+small kernels (HTE horizon, reference over the horizon, FLA) are built this way.
 
 The cache key hashes the generated C source (which is the problem's structure), a
 description of what it computes, the casadi version, the compiler's identity and flags and,
@@ -29,6 +29,10 @@ from kneeaan.compiled.binding import CompiledFunction
 from kneeaan.errors import SolverError
 
 CACHE_ENV = "KNEEAAN_CACHE_DIR"
+
+#: Flags of the control loop's small kernels (HTE horizon, reference, FLA): plain -O2, IEEE
+#: semantics kept so that NaN in gives NaN out, as in their numpy twins.
+KERNEL_FLAGS = ("-O2", "-fPIC", "-shared")
 
 
 def default_cache_dir() -> Path:
@@ -176,3 +180,25 @@ def build_functions(groups: dict[str, list[ca.Function]], description: dict,
     functions = {f.name(): CompiledFunction(path, f.name(), lib.name)
                  for lib, path in zip(sources, paths, strict=True) for f in groups[lib.name]}
     return functions, tuple(paths)
+
+
+def build_kernel(function: ca.Function, library: str,
+                 cache_dir: Path | str | None = None) -> CompiledFunction | None:
+    """One small Function as its own library, compiled with :data:`KERNEL_FLAGS`.
+
+    Parameters
+    ----------
+    function : casadi.Function
+    library : str
+        Name of the generated C file and library.
+    cache_dir : path, optional
+        Library cache (default :func:`default_cache_dir`).
+
+    Returns
+    -------
+    CompiledFunction or None
+        None when no C compiler is found (the caller falls back to numpy).
+    """
+    built = build_functions({library: [function]}, {"kernel": function.name()}, KERNEL_FLAGS,
+                            cache_dir)
+    return None if built is None else built[0][function.name()]
