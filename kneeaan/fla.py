@@ -418,8 +418,14 @@ class ModeDetector:
         np.dot(self._penalties, self._mu, out=m)
         np.subtract(self._ones[0], m, out=m)
         np.maximum(m, self._zeros_n, out=m)
-        if self._rise is not None:
-            m_now = min(float(m[0]), float(self.m_cap[0]))
-            np.add(self._rise, m_now, out=self._ceiling)
-            np.minimum(m, self._ceiling, out=m)
+        self.limit_rise(m)
         return m
+
+    def limit_rise(self, mode_weight: np.ndarray) -> None:
+        """Apply the rate limit of ``rise_offsets`` and :attr:`m_cap` to a horizon of m in
+        place (no-op without ``rise_offsets``): what the horizon evaluation does to its
+        own m, for an m from elsewhere (the control law's m = 1 while the HTE is off)."""
+        if self._rise is not None:
+            m_now = min(float(mode_weight[0]), float(self.m_cap[0]))
+            np.add(self._rise, m_now, out=self._ceiling)
+            np.minimum(mode_weight, self._ceiling, out=mode_weight)

@@ -284,7 +284,6 @@ class ControlLaw:
             self._theta_ref_h, self._tau_h_h = np.zeros(n + 1), np.zeros(n)
             self._mode_weight_h = np.empty(n)
         self._mode_weight_h.fill(1.0)
-        self._m_ramp = np.empty(n)
         rise = cfg.mode_weight_rise_per_s
         # how much m may rise from now to each interval start: rise · t_k (constant)
         self._m_rise = self._offsets[:n] * rise if rise is not None else None
@@ -574,9 +573,9 @@ class ControlLaw:
         # horizon too: the FLA applies the limit (m_cap, its rise_offsets)
         rise = cfg.mode_weight_rise_per_s if self.mode == "aan" else None
         fla = self._fla
+        if rise is not None:
+            fla.m_cap[0] = self._m_last + rise * dt
         if hte_on:
-            if rise is not None:
-                fla.m_cap[0] = self._m_last + rise * dt
             self._fla_horizon()  # μA, μS over the horizon; m into _mode_weight_h
             mu_a = float(fla.mu_a[0])
             mu_s = float(fla.mu_s[0])
@@ -585,10 +584,7 @@ class ControlLaw:
         if self.mode == "aan":
             if not hte_on:
                 self._mode_weight_h.fill(1.0)
-                if rise is not None:
-                    m_now = min(1.0, self._m_last + rise * dt)
-                    np.add(self._m_rise, m_now, out=self._m_ramp)
-                    np.minimum(self._mode_weight_h, self._m_ramp, out=self._mode_weight_h)
+                fla.limit_rise(self._mode_weight_h)
             self._m_last = float(self._mode_weight_h[0])
         elif self._uses_mpc:
             self._mode_weight_h.fill(fixed_mode_weight(self.mode, self._p_a, self._p_s))
