@@ -374,7 +374,7 @@ class MpcSolver:
             status = MpcStatus.MAX_ITERATIONS
         else:
             status = MpcStatus.OK
-        self._last = (status, iterations, solve_time, info, target)
+        self._last = (status, iterations, solve_time, info)
         self._last_result = None
         if status is MpcStatus.OK or status is MpcStatus.MAX_ITERATIONS:
             self._current = target
@@ -384,19 +384,20 @@ class MpcSolver:
         self._ticks_since_good += 1
         return math.nan
 
+    def _last_solve(self) -> tuple:
+        if self._last is None:
+            raise SolverError("no MPC step has been solved yet")
+        return self._last
+
     @property
     def last_status(self) -> MpcStatus:
         """Status of the last :meth:`solve`."""
-        if self._last is None:
-            raise SolverError("no MPC step has been solved yet")
-        return self._last[0]
+        return self._last_solve()[0]
 
     @property
     def last_solve_time_s(self) -> float:
         """Wall-clock time of the last :meth:`solve`, s."""
-        if self._last is None:
-            raise SolverError("no MPC step has been solved yet")
-        return self._last[2]
+        return self._last_solve()[2]
 
     def result(self) -> MpcResult:
         """The typed result of the last :meth:`solve` (built once, then the same object).
@@ -408,9 +409,7 @@ class MpcSolver:
         """
         if self._last_result is not None:
             return self._last_result
-        if self._last is None:
-            raise SolverError("no MPC step has been solved yet")
-        status, iterations, solve_time, info, target = self._last
+        status, iterations, solve_time, info = self._last_solve()
         if status is MpcStatus.OK or status is MpcStatus.MAX_ITERATIONS:
             result = self._good_result()
         else:
