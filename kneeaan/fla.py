@@ -33,6 +33,7 @@ from pydantic import Field, model_validator
 from scipy.special import expit
 
 from kneeaan.compiled import codegen
+from kneeaan.compiled.binding import check_buffer
 from kneeaan.config import FrozenModel
 from kneeaan.errors import ConfigError
 
@@ -381,12 +382,10 @@ class ModeDetector:
             Where m goes (default :attr:`mode_weight`).
         """
         n = self.horizon_steps
-        for name, a in (("tau_h_hat", tau_h_hat), ("theta_dot_ref", theta_dot_ref),
-                        ("mode_weight", mode_weight)):
-            if a is not None and (a.shape != (n,) or a.dtype != np.float64
-                                  or not a.flags.c_contiguous):
-                raise ConfigError(f"FLA buffer {name!r} must be contiguous float64 of shape "
-                                  f"({n},), got {a.dtype} {a.shape}")
+        for name, a in (("tau_h_hat", tau_h_hat), ("theta_dot_ref", theta_dot_ref)):
+            check_buffer(a, (n,), f"FLA buffer {name!r}", writable=False, error=ConfigError)
+        if mode_weight is not None:
+            check_buffer(mode_weight, (n,), "FLA buffer 'mode_weight'", error=ConfigError)
         out = self.mode_weight if mode_weight is None else mode_weight
         if self._kernel is not None:
             return self._kernel.bind([tau_h_hat, theta_dot_ref, self._penalties, self.m_cap],

@@ -24,6 +24,7 @@ import numpy as np
 from pydantic import Field
 
 from kneeaan.compiled import codegen
+from kneeaan.compiled.binding import check_buffer
 from kneeaan.config import FrozenModel
 from kneeaan.errors import DataError, check_option
 
@@ -373,11 +374,7 @@ class HorizonPredictor:
         if out is None:
             self.tau_h_hat = self._full if self._sample_ticks is None else np.zeros(size)
         else:
-            if (out.shape != (size,) or out.dtype != np.float64
-                    or not out.flags.c_contiguous or not out.flags.writeable):
-                raise DataError(f"out must be a writable contiguous float64 array of shape "
-                                f"({size},), got {out.dtype} {out.shape}")
-            self.tau_h_hat = out
+            self.tau_h_hat = check_buffer(out, (size,), "out")
             out.fill(0.0)
         self._clip = self.settings.clip_nm
         if self._clip is not None:

@@ -16,8 +16,8 @@ import numpy as np
 from pydantic import Field
 
 from kneeaan.compiled import codegen
+from kneeaan.compiled.binding import check_buffer
 from kneeaan.config import FrozenModel
-from kneeaan.errors import DataError
 
 
 class SinusoidReference(FrozenModel):
@@ -183,14 +183,8 @@ class HaltingReference:
         self._dot_gain_n = np.full(n, -reference.amplitude_rad * self._w)
         self._amp_n = np.full(n, reference.amplitude_rad)
         self._offset_n = np.full(n, reference.offset_rad)
-        if theta_ref_out is None:
-            self.theta_ref = np.empty(n)
-        elif (theta_ref_out.shape != (n,) or theta_ref_out.dtype != np.float64
-              or not theta_ref_out.flags.c_contiguous or not theta_ref_out.flags.writeable):
-            raise DataError(f"theta_ref_out must be a writable contiguous float64 array of "
-                             f"shape ({n},), got {theta_ref_out.dtype} {theta_ref_out.shape}")
-        else:
-            self.theta_ref = theta_ref_out
+        self.theta_ref = (np.empty(n) if theta_ref_out is None
+                          else check_buffer(theta_ref_out, (n,), "theta_ref_out"))
         self.theta_dot_ref = np.empty(n)
         self.theta_dot_fla = np.empty(n)
         self._kernel_call = None

@@ -16,7 +16,23 @@ from pathlib import Path
 
 import numpy as np
 
-from kneeaan.errors import SolverError
+from kneeaan.errors import DataError, SolverError
+
+
+def check_buffer(array: np.ndarray, shape: tuple[int, ...], name: str, *,
+                 writable: bool = True, error: type[Exception] = DataError) -> np.ndarray:
+    """``array`` if it can serve as a kernel's buffer of ``shape`` (contiguous float64, and
+    writable when the kernel writes it); else ``error`` naming ``name``.
+
+    A bound kernel reads and writes through raw pointers, past numpy's own checks, so the
+    buffers are checked once, when they are bound.
+    """
+    if (array.shape != shape or array.dtype != np.float64 or not array.flags.c_contiguous
+            or (writable and not array.flags.writeable)):
+        need = "writable contiguous float64" if writable else "contiguous float64"
+        raise error(f"{name} must be a {need} array of shape {shape}, got {array.dtype} "
+                    f"{array.shape}")
+    return array
 
 
 class CompiledFunction:
