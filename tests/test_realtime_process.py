@@ -57,6 +57,18 @@ def _drain_until_done(proc, *, beat=True, timeout_s=20.0, on_records=None):
     return np.concatenate(records), events
 
 
+def _run_to_end(proc, on_records):
+    """Start the controller, let it run its plan while draining, always clean up."""
+    try:
+        proc.start()
+        proc.wait_ready(timeout_s=120)
+        proc.go()
+        return _drain_until_done(proc, on_records=on_records)
+    finally:
+        proc.join(5)
+        proc.close()
+
+
 def test_build_error_reaches_the_supervisor_with_its_type():
     cfg = LawConfig(mode="aan", preset="safe", knee=PAPER_EXO)  # aan needs an HTE model
     spec = ControllerSpec(law=cfg.model_dump(mode="json"), plan=SessionPlan.single("R", 1.0),
@@ -84,14 +96,7 @@ def test_commands_change_parameters_and_stop_early():
             sent["stop"] = proc.send(Command.STOP)
             sent["stop_tick"] = int(records[-1]["tick"])
 
-    try:
-        proc.start()
-        proc.wait_ready(timeout_s=120)
-        proc.go()
-        records, events = _drain_until_done(proc, on_records=on_records)
-    finally:
-        proc.join(5)
-        proc.close()
+    records, events = _run_to_end(proc, on_records)
     kinds = [e[1] for e in events]
     assert sent["p_a"] and sent["stop"]
     assert any(k == "parameter" and "p_a" in m for _, k, m in events)
@@ -180,15 +185,7 @@ def _run_with_stalls(stalls, duration_s=1.5):
                 os.kill(proc.pid, signal.SIGCONT)
                 time.sleep(gap_s)
 
-    try:
-        proc.start()
-        proc.wait_ready(timeout_s=120)
-        proc.go()
-        records, events = _drain_until_done(proc, on_records=on_records)
-    finally:
-        proc.join(5)
-        proc.close()
-    return records, events
+    return _run_to_end(proc, on_records)
 
 
 def test_an_isolated_stall_is_ridden_out_and_a_burst_stops_safely():
