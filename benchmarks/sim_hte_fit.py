@@ -22,6 +22,7 @@ import numpy as np
 from scipy import signal
 
 from kneeaan.hardware.sim import SimBackend, SimulatorSettings, load_virtual_subject
+from kneeaan.hte import fit_hte
 from kneeaan.simulate import PdGains, simulate_records
 
 FS_EMG = 2048.0
@@ -48,19 +49,14 @@ def trial(subject, condition: str, seconds: float, seed: int):
     return recs, emg_t, emg_raw, elapsed
 
 
-def fit(env: np.ndarray, tau: np.ndarray, max_lead: int) -> tuple[np.ndarray, int, float]:
-    """Best (coefficients [b0, a1, a2], lead in ticks, rmse) over leads in ±max_lead."""
-    best = None
-    n = len(tau)
-    for lead in range(-max_lead, max_lead + 1):
-        lo, hi = max(0, -lead), min(n, n - lead)
-        x = np.column_stack([np.ones(hi - lo), env[lo:hi]])
-        y = tau[lo + lead:hi + lead]
-        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
-        rmse = float(np.sqrt(np.mean((x @ coef - y) ** 2)))
-        if best is None or rmse < best[2]:
-            best = (coef, lead, rmse)
-    return best
+def fit(envs: list[np.ndarray], taus: list[np.ndarray], max_lead_s: float
+        ) -> tuple[tuple[float, float, float], float, float]:
+    """``kneeaan.hte.fit_hte`` over trials (pairs never cross one): (b0, a1, a2), lead in
+    s, rmse in N·m, best lead in ±max_lead_s."""
+    trials = np.concatenate([np.full(len(tau), i) for i, tau in enumerate(taus)])
+    model = fit_hte(np.concatenate(envs), np.concatenate(taus), RATE, max_lead_s=max_lead_s,
+                    trial_ids=trials)
+    return (model.b0, model.a1, model.a2), model.lead_s, model.rmse_nm
 
 
 def median_frequency(x: np.ndarray) -> float:
@@ -96,21 +92,17 @@ def main() -> None:
                 medians.append(median_frequency(active))
         for cond in ("EA", "ER", "FA", "FR"):
             tau_hr.append(tau_e["R"] - tau_e[cond])
-        tau_true = np.concatenate(tau_true)
         print(f"{name}: paper b0={subject.hte.b0:.3f} a1={subject.hte.a1:.1f} "
               f"a2={subject.hte.a2:.1f}; EMG median frequency of the active muscle "
-              f"{np.mean(medians):.1f} Hz; true tau_h range {np.ptp(tau_true):.1f} N*m")
+              f"{np.mean(medians):.1f} Hz; true tau_h range "
+              f"{np.ptp(np.concatenate(tau_true)):.1f} N*m")
         for causal in (False, True):
-            env = np.concatenate(envs[causal])
-            coef, lead, rmse = fit(env, tau_true, max_lead=100)
-            print(f"  {'causal    ' if causal else 'zero-phase'} vs true tau_h : "
-                  f"b0={coef[0]:+.3f} a1={coef[1]:6.1f} a2={coef[2]:7.1f} "
-                  f"lead={lead / RATE * 1e3:+5.0f} ms rmse={rmse:.2f} N*m")
-            env_c = np.concatenate(envs[causal][1:])
-            coef, lead, rmse = fit(env_c, np.concatenate(tau_hr), max_lead=100)
-            print(f"  {'causal    ' if causal else 'zero-phase'} vs tau_hr     : "
-                  f"b0={coef[0]:+.3f} a1={coef[1]:6.1f} a2={coef[2]:7.1f} "
-                  f"lead={lead / RATE * 1e3:+5.0f} ms rmse={rmse:.2f} N*m")
+            for against, envs_used, taus in (("true tau_h ", envs[causal], tau_true),
+                                             ("tau_hr     ", envs[causal][1:], tau_hr)):
+                coef, lead_s, rmse = fit(envs_used, taus, max_lead_s=0.2)
+                print(f"  {'causal    ' if causal else 'zero-phase'} vs {against}: "
+                      f"b0={coef[0]:+.3f} a1={coef[1]:6.1f} a2={coef[2]:7.1f} "
+                      f"lead={lead_s * 1e3:+5.0f} ms rmse={rmse:.2f} N*m")
     print(f"simulator alone (PD loop incl.): {ticks_total / elapsed_total:.0f} ticks/s = "
           f"{ticks_total / elapsed_total / RATE:.1f}x real time")
 

@@ -13,6 +13,7 @@ from kneeaan.hardware.sim import (
     SimulatorSettings,
     load_virtual_subject,
 )
+from kneeaan.hte import fit_hte
 from kneeaan.simulate import PdGains, simulate_records
 
 FS = 2048.0
@@ -125,20 +126,6 @@ def test_envelope_tracks_activation_and_emg_leads_torque():
     assert lead_s == pytest.approx(emd, abs=0.012)
 
 
-def _fit(env, tau, max_lead):
-    best = None
-    n = len(tau)
-    for lead in range(-max_lead, max_lead + 1, 2):
-        lo, hi = max(0, -lead), min(n, n - lead)
-        x = np.column_stack([np.ones(hi - lo), env[lo:hi]])
-        y = tau[lo + lead:hi + lead]
-        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
-        rmse = float(np.sqrt(np.mean((x @ coef - y) ** 2)))
-        if best is None or rmse < best[2]:
-            best = (coef, lead, rmse)
-    return best
-
-
 def test_linear_hte_fit_recovers_the_paper_gains_approximately():
     subject = load_virtual_subject("paper-S2")
     envs, taus = [], []
@@ -147,10 +134,12 @@ def test_linear_hte_fit_recovers_the_paper_gains_approximately():
         env = paper_envelope(raw)
         envs.append(np.column_stack([np.interp(recs["t"], emg_t, env[:, c]) for c in (0, 1)]))
         taus.append(recs["sim_tau_h"])
-    coef, lead, rmse = _fit(np.concatenate(envs), np.concatenate(taus), max_lead=60)
-    assert coef[1] == pytest.approx(subject.hte.a1, rel=0.15)
-    assert coef[2] == pytest.approx(subject.hte.a2, rel=0.15)
-    assert abs(coef[0]) < 1.0
-    assert 0.0 < lead / RATE < 0.1, "zero-phase envelope leads the torque"
+    trials = np.concatenate([np.full(len(tau), i) for i, tau in enumerate(taus)])
+    fitted = fit_hte(np.concatenate(envs), np.concatenate(taus), RATE, max_lead_s=60 / RATE,
+                     trial_ids=trials)
+    assert fitted.a1 == pytest.approx(subject.hte.a1, rel=0.15)
+    assert fitted.a2 == pytest.approx(subject.hte.a2, rel=0.15)
+    assert abs(fitted.b0) < 1.0
+    assert 0.0 < fitted.lead_s < 0.1, "zero-phase envelope leads the torque"
     # Only approximately linear: a real residual, but far below the torque's size.
-    assert 0.5 < rmse < 0.2 * np.ptp(np.concatenate(taus))
+    assert 0.5 < fitted.rmse_nm < 0.2 * np.ptp(np.concatenate(taus))
