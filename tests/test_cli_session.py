@@ -13,27 +13,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_run import run_cli
 
-from kneeaan.cli import main as cli_main
 from kneeaan.control.flags import Flag
 from kneeaan.storage import read_session_log
 
 RATE = 500.0
 
 
-def _kneeaan(home, *args):
-    try:
-        cli_main(["--home", str(home), *args])
-    except SystemExit as done:
-        return done.code or 0
-    return 0
-
-
 @pytest.fixture(scope="module")
 def home(tmp_path_factory):
     root = tmp_path_factory.mktemp("home")
-    assert _kneeaan(root, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
-    assert _kneeaan(root, "subject", "new", "RAW") == 0  # no calibration at all
+    assert run_cli(root, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
+    assert run_cli(root, "subject", "new", "RAW") == 0  # no calibration at all
     return root
 
 
@@ -53,7 +45,7 @@ def home(tmp_path_factory):
 ])
 def test_bad_input_exits_2_with_one_line(home, capsys, args, needle):
     before = sorted(home.rglob("*.h5"))
-    assert _kneeaan(home, "session", *args, "--fast", "--json") == 2
+    assert run_cli(home, "session", *args, "--fast", "--json") == 2
     captured = capsys.readouterr()
     assert captured.out == ""
     lines = captured.err.strip().splitlines()
@@ -63,7 +55,7 @@ def test_bad_input_exits_2_with_one_line(home, capsys, args, needle):
 
 
 def test_json_prints_log_path_and_summary(home, capsys):
-    code = _kneeaan(home, "session", "--subject", "S1", "--mode", "aan", "--condition", "EA",
+    code = run_cli(home, "session", "--subject", "S1", "--mode", "aan", "--condition", "EA",
                     "--duration", "4", "--fast", "--json", "--preset", "paper", "--p-a",
                     "0.3", "--adaptation", "--r-th", "0.9")
     out = capsys.readouterr().out

@@ -50,15 +50,13 @@ def test_on_emg_fault_is_validated():
 
 @pytest.fixture(scope="module")
 def pd_config(tmp_path_factory):
-    from kneeaan.cli import main as cli_main
+    from cli_run import run_cli
+
     from kneeaan.control.law import law_config_from_profiles
     from kneeaan.storage import ProfileStore
 
     home = tmp_path_factory.mktemp("home")
-    try:
-        cli_main(["--home", str(home), "subject", "new", "S1", "--from-virtual", "paper-S1"])
-    except SystemExit as done:
-        assert not done.code
+    assert run_cli(home, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
     store = ProfileStore(home)
     return lambda answer: law_config_from_profiles(
         store.load_subject("S1"), store.load_device(), mode="pd",

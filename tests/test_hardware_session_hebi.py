@@ -21,7 +21,8 @@ import pytest
 with contextlib.redirect_stdout(io.StringIO()):  # hebi prints a pynput notice on stdout
     import hebi
 
-from kneeaan.cli import main as cli_main
+from cli_run import run_cli
+
 from kneeaan.control.realtime import Channel, ControllerSpec, RealtimeLoop, build_law
 from kneeaan.errors import ConfigError, NotCalibratedError
 from kneeaan.hardware.factory import make_backend
@@ -42,14 +43,6 @@ ZERO_RAD, DIRECTION = 1.0, -1  # actuator at 1.0 rad with the shank hanging, −
 THETA_RAD = 0.7
 
 
-def _kneeaan(home, *args):
-    try:
-        cli_main(["--home", str(home), *args])
-    except SystemExit as done:
-        return done.code or 0
-    return 0
-
-
 def _rig_profile(device: DeviceProfile, **hebi) -> DeviceProfile:
     return device.model_copy(update={
         "zero_offset_rad": ZERO_RAD, "direction": DIRECTION, "joint_travel_rad": 0.9,
@@ -63,7 +56,7 @@ def _rig_profile(device: DeviceProfile, **hebi) -> DeviceProfile:
 @pytest.fixture(scope="module")
 def home(tmp_path_factory):
     root = tmp_path_factory.mktemp("home")
-    assert _kneeaan(root, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
+    assert run_cli(root, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
     store = ProfileStore(root)
     store.save_device(_rig_profile(store.load_device(missing_ok=True)))
     return root
@@ -234,7 +227,7 @@ def test_device_profile_round_trip_and_version_1_files(tmp_path):
 ])
 def test_bad_device_options_exit_2_with_one_line(home, capsys, args, needle):
     before = sorted(home.rglob("*.h5"))
-    assert _kneeaan(home, "session", "--subject", "S1", "--mode", "pd", "--json", *args) == 2
+    assert run_cli(home, "session", "--subject", "S1", "--mode", "pd", "--json", *args) == 2
     captured = capsys.readouterr()
     lines = captured.err.strip().splitlines()
     assert captured.out == "" and len(lines) == 1, captured.err
@@ -243,9 +236,9 @@ def test_bad_device_options_exit_2_with_one_line(home, capsys, args, needle):
 
 
 def test_hebi_without_family_and_name_exits_2(tmp_path, capsys):
-    assert _kneeaan(tmp_path, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
+    assert run_cli(tmp_path, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
     capsys.readouterr()
-    assert _kneeaan(tmp_path, "session", "--subject", "S1", "--mode", "pd", "--backend",
+    assert run_cli(tmp_path, "session", "--subject", "S1", "--mode", "pd", "--backend",
                     "hebi", "--json") == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "--hebi-family and --hebi-name" in lines[0]

@@ -24,8 +24,8 @@ import uuid
 
 import numpy as np
 import pytest
+from cli_run import run_cli
 
-from kneeaan.cli import main as cli_main
 from kneeaan.control.flags import Flag
 from kneeaan.control.law import LawConfig
 from kneeaan.control.realtime import LoopSettings
@@ -46,10 +46,7 @@ ROBUST_LOOP = LoopSettings(burst_window_ticks=25, burst_count=26, heartbeat_time
 @pytest.fixture(scope="module")
 def home(tmp_path_factory):
     root = tmp_path_factory.mktemp("home")
-    try:
-        cli_main(["--home", str(root), "subject", "new", "S1", "--from-virtual", "paper-S1"])
-    except SystemExit as done:
-        assert not done.code
+    assert run_cli(root, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
     store = ProfileStore(root)
     device = store.load_device(missing_ok=True)
     # the stream as a lab would configure it; the child's start-up on a loaded machine can

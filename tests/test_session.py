@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from cli_run import run_cli
 
-from kneeaan.cli import main as cli_main
 from kneeaan.control.flags import Flag
 from kneeaan.control.law import LawConfig
 from kneeaan.control.plan import Segment, SessionPlan, parse_segment_message
@@ -28,10 +28,7 @@ QUIET_LOOP = dict(realtime_priority=0, cpu=None)  # tests must not take a CPU fr
 @pytest.fixture(scope="module")
 def home(tmp_path_factory):
     root = tmp_path_factory.mktemp("home")
-    try:
-        cli_main(["--home", str(root), "subject", "new", "S1", "--from-virtual", "paper-S1"])
-    except SystemExit as done:
-        assert done.code in (0, None)
+    assert run_cli(root, "subject", "new", "S1", "--from-virtual", "paper-S1") == 0
     return root
 
 
