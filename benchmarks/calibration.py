@@ -17,16 +17,16 @@ from pathlib import Path
 
 
 def main() -> None:
-    from kneeaan.calibration import (
+    from kneeaan.emg import EnvelopeSettings, causal_delay
+    from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
+    from kneeaan.storage import ProfileStore, SubjectProfile
+    from kneeaan.workflows.calibration import (
         CalibrationRun,
         CalibrationSettings,
         calibrate_exo,
         calibrate_hte,
         calibrate_limb,
     )
-    from kneeaan.emg import EnvelopeSettings, causal_delay
-    from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
-    from kneeaan.storage import ProfileStore, SubjectProfile
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--subjects", default="paper-S1,paper-S2,paper-S3")

@@ -52,8 +52,8 @@ def run(duration_s: float, busy: bool, realtime: bool, mode: str = "aan",
     from kneeaan.control.realtime import BackendSpec, LoopSettings
     from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
     from kneeaan.hte import HteModel
-    from kneeaan.session import run_session
     from kneeaan.storage import read_session_log
+    from kneeaan.workflows.session import run_session
 
     subject = load_virtual_subject("paper-S1")
     hte = HteModel(b0=subject.hte.b0, a1=subject.hte.a1, a2=subject.hte.a2)

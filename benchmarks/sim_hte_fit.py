@@ -23,7 +23,7 @@ from scipy import signal
 
 from kneeaan.hardware.sim import SimBackend, SimulatorSettings, load_virtual_subject
 from kneeaan.hte import fit_hte
-from kneeaan.simulate import PdGains, simulate_records
+from kneeaan.workflows.simulate import PdGains, simulate_records
 
 FS_EMG = 2048.0
 RATE = 500.0

@@ -13,8 +13,8 @@ import argparse
 import time
 
 from kneeaan.hardware.sim import SimBackend, SimulatorSettings, load_virtual_subject
-from kneeaan.simulate import simulate_records
 from kneeaan.trajectory import SinusoidReference
+from kneeaan.workflows.simulate import simulate_records
 
 
 def backend_only(subject, seconds: float) -> float:

@@ -20,8 +20,8 @@ import time
 from pathlib import Path
 
 from kneeaan.hardware.sim import load_virtual_subject
-from kneeaan.protocol import load_protocol
-from kneeaan.study import StudySpec, run_study
+from kneeaan.workflows.protocol import load_protocol
+from kneeaan.workflows.study import StudySpec, run_study
 
 ROOT = Path(__file__).resolve().parents[1]
 

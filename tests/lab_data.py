@@ -18,11 +18,11 @@ from console import run_kneeaan
 def make_home(root: Path) -> tuple[Path, Path]:
     """(home, log): subject S1 from paper-S1 and one 3 s aan EA session with halting on.
 
-    The session runs in-process (``kneeaan.inprocess``: the controller's own loop and the
+    The session runs in-process (``kneeaan.workflows.inprocess``: the controller's own loop and the
     same log as ``kneeaan session --fast``), so a loaded machine cannot cut it short by a
     lost supervisor heartbeat."""
-    from kneeaan.inprocess import run_session_in_process
-    from kneeaan.session import SessionRequest, run_subject_session
+    from kneeaan.workflows.inprocess import run_session_in_process
+    from kneeaan.workflows.session import SessionRequest, run_subject_session
 
     home = root / "home"
     done = run_kneeaan(home, "subject", "new", "S1", "--from-virtual", "paper-S1")

@@ -8,8 +8,8 @@ PKG = Path(__file__).resolve().parents[1] / "kneeaan"
 CORE = {"model", "trajectory", "emg", "hte", "fla", "mpc", "compiled", "units", "errors",
         "config"}
 FORBIDDEN_IN_CORE = {"kneeaan.storage", "kneeaan.hardware", "kneeaan.cli", "kneeaan.control",
-                     "kneeaan.session", "kneeaan.calibration", "kneeaan.study",
-                     "kneeaan.report", "typer", "rich", "h5py", "matplotlib"}
+                     "kneeaan.workflows", "kneeaan.report", "typer", "rich", "h5py",
+                     "matplotlib"}
 
 
 def _imports(path: Path) -> set[str]:
@@ -46,7 +46,7 @@ def test_nothing_imports_cli():
 
 
 def test_hardware_and_control_do_not_import_orchestration():
-    upper = {"kneeaan.session", "kneeaan.calibration", "kneeaan.study", "kneeaan.report",
+    upper = {"kneeaan.workflows", "kneeaan.report",
              "kneeaan.cli", "typer", "rich"}
     for name, path in _modules():
         if name.split(".")[0] in {"hardware", "control", "identification"}:
@@ -60,8 +60,7 @@ REPORT_PURE = {"report.metrics", "report.cycles", "report.events", "report.diges
 
 
 def test_report_pure_modules_stay_pure():
-    forbidden = {"kneeaan.storage", "kneeaan.session", "kneeaan.calibration",
-                 "kneeaan.study", "kneeaan.cli", "kneeaan.hardware", "kneeaan.session_summary",
+    forbidden = {"kneeaan.storage", "kneeaan.workflows", "kneeaan.cli", "kneeaan.hardware",
                  "matplotlib", "h5py", "typer", "rich"}
     forbidden |= {f"kneeaan.{m}" for m in ("report.build", "report.figures", "report.html",
                                            "report.calibration", "report.study")}
@@ -77,3 +76,31 @@ def test_below_the_report_only_its_pure_modules_are_imported():
             continue
         used = _hits(_imports(path), {"kneeaan.report"})
         assert used <= allowed, (name, used - allowed)
+
+
+#: The layers below the workflows (DESIGN §2): none of them may import a workflow.
+BELOW_WORKFLOWS = CORE | {"hardware", "control", "identification", "storage", "limits",
+                          "exercise", "export", "replay"}
+
+
+def test_layers_below_do_not_import_workflows():
+    for name, path in _modules():
+        if name.split(".")[0] in BELOW_WORKFLOWS:
+            assert not _hits(_imports(path), {"kneeaan.workflows"}), name
+
+
+def test_workflows_import_no_rendering():
+    """Workflows produce data; figures, HTML and terminal output are the edges' (cli,
+    report rendering)."""
+    rendering = {"kneeaan.cli", "typer", "rich", "matplotlib"}
+    for name, path in _modules():
+        if name.startswith("workflows"):
+            assert not _hits(_imports(path), rendering), name
+
+
+def test_no_workflow_module_loose_at_the_top():
+    """The top of the package holds the domain's small shared modules; workflows live in
+    ``kneeaan/workflows/`` (issue 14's design note)."""
+    top = {p.stem for p in PKG.glob("*.py")}
+    assert top <= {"__init__", "__main__", "config", "errors", "units", "limits", "model",
+                   "trajectory", "exercise", "fla", "hte", "dial"}, sorted(top)

@@ -15,14 +15,6 @@ import h5py
 import numpy as np
 import pytest
 
-from kneeaan.calibration import (
-    CalibrationRun,
-    CalibrationSettings,
-    analyse_limb,
-    calibrate_hte,
-    calibrate_limb,
-    identification_plan,
-)
 from kneeaan.control.law import law_config_from_profiles
 from kneeaan.control.plan import Segment, SessionPlan
 from kneeaan.emg import EnvelopeSettings, causal_delay
@@ -30,6 +22,14 @@ from kneeaan.errors import DataError, NotCalibratedError
 from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
 from kneeaan.storage import ProfileStore, SubjectProfile
 from kneeaan.trajectory import SinusoidReference
+from kneeaan.workflows.calibration import (
+    CalibrationRun,
+    CalibrationSettings,
+    analyse_limb,
+    calibrate_hte,
+    calibrate_limb,
+    identification_plan,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -236,13 +236,13 @@ def test_live_repeat_of_a_flagged_trial(live, tmp_path, monkeypatch):
     store.save_subject(SubjectProfile(subject_id="S1b", virtual_subject="paper-S1"))
     settings = CalibrationSettings(frequencies_hz=(0.2, 0.25), trial_min_s=4.0,
                                    min_frequencies=2)
-    import kneeaan.calibration as calibration
+    import kneeaan.workflows.calibration.limb as limb_step
 
-    original = calibration.identification_plan
+    original = limb_step.identification_plan
     calls = []
 
-    def plan_with_effort(step, settings_, frequencies_hz=None):
-        plan = original(step, settings_, frequencies_hz)
+    def plan_with_effort(step, settings_, frequencies_hz=None, **shape):
+        plan = original(step, settings_, frequencies_hz, **shape)
         calls.append(tuple(s.label for s in plan.segments))
         if len(calls) == 1:  # first session: effort in the 0.25 Hz trial
             segments = [s.model_copy(update={"condition": "EA"}) if s.label == "limb-0.25Hz"
@@ -250,7 +250,7 @@ def test_live_repeat_of_a_flagged_trial(live, tmp_path, monkeypatch):
             plan = SessionPlan(segments=tuple(segments))
         return plan
 
-    monkeypatch.setattr(calibration, "identification_plan", plan_with_effort)
+    monkeypatch.setattr(limb_step, "identification_plan", plan_with_effort)
     questions = []
     run = CalibrationRun(home=home, settings=settings, handle_signals=False,
                          ask=lambda q: questions.append(q) or True)

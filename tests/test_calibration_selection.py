@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from kneeaan.calibration import (
+from kneeaan.workflows.calibration import (
     CalibrationSettings,
     LoggedTrial,
     hte_plan,

@@ -171,7 +171,7 @@ def test_live_view_renders_the_tick_and_the_progress():
 
     from kneeaan.cli.live import LiveView
     from kneeaan.control.record import RECORD_DTYPE
-    from kneeaan.session import LiveSnapshot
+    from kneeaan.workflows.session import LiveSnapshot
 
     record = np.zeros((), RECORD_DTYPE)
     record["theta"], record["theta_ref"], record["tau_e"] = 0.612, 0.655, 7.25

@@ -15,7 +15,6 @@ from kneeaan.exercise import (
     resolve_exercise,
 )
 from kneeaan.model import KneeParams
-from kneeaan.protocol import parse_protocol
 from kneeaan.report.metrics import movement_phase_masks
 from kneeaan.trajectory import (
     HaltingReference,
@@ -24,6 +23,7 @@ from kneeaan.trajectory import (
     SinusoidReference,
     TableReference,
 )
+from kneeaan.workflows.protocol import parse_protocol
 
 DT = 0.002
 LO, HI, PERIOD, HOLD = 0.3, 1.1, 5.0, 0.5

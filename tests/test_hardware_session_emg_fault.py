@@ -70,9 +70,9 @@ def test_simulated_dropout_in_a_two_trial_session(pd_config, tmp_path, answer):
     from kneeaan.control.plan import Segment, SessionPlan
     from kneeaan.control.realtime import BackendSpec, LoopSettings, SimFault
     from kneeaan.hardware.sim import load_virtual_subject
-    from kneeaan.inprocess import run_session_in_process
     from kneeaan.storage import read_session_log
     from kneeaan.trajectory import SinusoidReference
+    from kneeaan.workflows.inprocess import run_session_in_process
 
     plan = SessionPlan(segments=(
         Segment(label="slow", duration_s=1.0),
@@ -115,8 +115,8 @@ def test_a_fault_stop_crossing_the_end_of_the_plan_is_not_a_completed_session(pd
     from kneeaan.control.plan import SessionPlan
     from kneeaan.control.realtime import BackendSpec, LoopSettings, SimFault
     from kneeaan.hardware.sim import load_virtual_subject
-    from kneeaan.inprocess import run_session_in_process
     from kneeaan.storage import read_session_log
+    from kneeaan.workflows.inprocess import run_session_in_process
 
     backend = BackendSpec(virtual_subject=load_virtual_subject("paper-S1").model_dump(
         mode="json"), faults=(SimFault(kind="emg-dropout", at_s=0.9),))

@@ -27,17 +27,17 @@ from cli_run import run_cli
 from kneeaan.control.realtime import Channel, ControllerSpec, RealtimeLoop, build_law
 from kneeaan.errors import ConfigError, NotCalibratedError
 from kneeaan.hardware.factory import make_backend
-from kneeaan.session import (
-    DeviceSelection,
-    SessionRequest,
-    backend_options,
-    run_subject_session,
-)
 from kneeaan.storage import (
     DeviceProfile,
     EmgStreamProfile,
     HebiActuatorProfile,
     ProfileStore,
+)
+from kneeaan.workflows.session import (
+    DeviceSelection,
+    SessionRequest,
+    backend_options,
+    run_subject_session,
 )
 
 ZERO_RAD, DIRECTION = 1.0, -1  # actuator at 1.0 rad with the shank hanging, − = extension

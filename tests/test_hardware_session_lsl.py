@@ -33,8 +33,8 @@ from kneeaan.emg import envelope
 from kneeaan.hardware.lsl.outlet import simulated_emg_chunks
 from kneeaan.hardware.sim import load_virtual_subject
 from kneeaan.hte import HorizonPredictor, HorizonSettings
-from kneeaan.session import DeviceSelection, SessionRequest, run_subject_session
 from kneeaan.storage import EmgStreamProfile, ProfileStore, read_session_log
+from kneeaan.workflows.session import DeviceSelection, SessionRequest, run_subject_session
 
 SEED = 3
 CHUNK = 32

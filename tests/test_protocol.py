@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from kneeaan.errors import ConfigError
-from kneeaan.protocol import (
+from kneeaan.workflows.protocol import (
     PauseStep,
     SessionStep,
     load_protocol,

@@ -11,7 +11,7 @@ from kneeaan.cli.live import LiveView, ProgressLines
 from kneeaan.control.plan import Segment, segment_message
 from kneeaan.control.record import RECORD_DTYPE
 from kneeaan.report.digest import CONDITION_INSTRUCTIONS
-from kneeaan.session import LiveSnapshot
+from kneeaan.workflows.session import LiveSnapshot
 
 
 def _snap(elapsed, events, total=56.0):
@@ -78,7 +78,7 @@ def test_live_view_shows_the_current_condition_and_its_time_left():
 
 def test_console_operator_counts_down_and_reports_each_step(monkeypatch):
     from kneeaan.cli import run as run_cli_module
-    from kneeaan.protocol import SessionStep
+    from kneeaan.workflows.protocol import SessionStep
 
     buffer = io.StringIO()
     monkeypatch.setattr(run_cli_module, "stderr_console",

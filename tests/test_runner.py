@@ -6,9 +6,10 @@ import os
 import pytest
 
 from kneeaan.errors import NotCalibratedError
-from kneeaan.inprocess import run_session_in_process
-from kneeaan.protocol import load_protocol
-from kneeaan.runner import (
+from kneeaan.storage import ProfileStore
+from kneeaan.workflows.inprocess import run_session_in_process
+from kneeaan.workflows.protocol import load_protocol
+from kneeaan.workflows.runner import (
     RunOptions,
     RunStopped,
     ScriptedOperator,
@@ -16,7 +17,6 @@ from kneeaan.runner import (
     read_manifest,
     run_protocol,
 )
-from kneeaan.storage import ProfileStore
 
 SHORT = """
 name = "short"

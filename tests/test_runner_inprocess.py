@@ -8,10 +8,10 @@ from kneeaan.control.plan import Segment, SessionPlan
 from kneeaan.control.realtime import BackendSpec, LoopSettings
 from kneeaan.errors import ConfigError
 from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
-from kneeaan.inprocess import run_session_in_process
-from kneeaan.session import run_session
 from kneeaan.storage import read_session_log
 from kneeaan.trajectory import SinusoidReference
+from kneeaan.workflows.inprocess import run_session_in_process
+from kneeaan.workflows.session import run_session
 
 TIMING = ("compute_time", "lateness", "solve_time")
 

@@ -17,9 +17,9 @@ from kneeaan.control.plan import Segment, SessionPlan, parse_segment_message
 from kneeaan.control.realtime import BackendSpec, LoopSettings, SimFault
 from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
 from kneeaan.hte import HteModel
-from kneeaan.session import SessionRequest, run_session, run_subject_session
 from kneeaan.storage import read_session_log
 from kneeaan.trajectory import SinusoidReference
+from kneeaan.workflows.session import SessionRequest, run_session, run_subject_session
 
 RATE = 500.0
 QUIET_LOOP = dict(realtime_priority=0, cpu=None)  # tests must not take a CPU from the others

@@ -14,7 +14,7 @@ from kneeaan.hardware.sim import (
     load_virtual_subject,
 )
 from kneeaan.hte import fit_hte
-from kneeaan.simulate import PdGains, simulate_records
+from kneeaan.workflows.simulate import PdGains, simulate_records
 
 FS = 2048.0
 RATE = 500.0

@@ -17,7 +17,7 @@ from kneeaan.hardware.sim import (
     parse_fault_spec,
 )
 from kneeaan.hardware.sim.faults import ScheduledFault
-from kneeaan.simulate import PdGains, simulate_records
+from kneeaan.workflows.simulate import PdGains, simulate_records
 
 RATE = 500.0
 

@@ -14,8 +14,8 @@ from kneeaan.hardware.sim import (
     VirtualSubject,
     load_virtual_subject,
 )
-from kneeaan.simulate import PdGains, simulate_records
 from kneeaan.trajectory import SinusoidReference
+from kneeaan.workflows.simulate import PdGains, simulate_records
 
 RATE = 500.0
 EXAMPLE = "subjects/virtual-example.toml"

@@ -13,9 +13,9 @@ import pytest
 
 from kneeaan.errors import ConfigError
 from kneeaan.hardware.sim import load_virtual_subject
-from kneeaan.protocol import load_protocol, parse_protocol
 from kneeaan.report.study import build_study_report
-from kneeaan.study import (
+from kneeaan.workflows.protocol import load_protocol, parse_protocol
+from kneeaan.workflows.study import (
     LIMB_SPREAD,
     STRENGTH_SPREAD,
     StudySpec,

@@ -21,8 +21,8 @@ from console import Completed, assert_no_traceback, kneeaan_command, run_kneeaan
 from test_study import TINY
 
 from kneeaan.hardware.sim import load_virtual_subject
-from kneeaan.protocol import parse_protocol
-from kneeaan.study import StudySpec, cohort_metrics, run_study
+from kneeaan.workflows.protocol import parse_protocol
+from kneeaan.workflows.study import StudySpec, cohort_metrics, run_study
 
 SHM = Path("/dev/shm")
 

@@ -1,7 +1,7 @@
 """``kneeaan calibrate exo|rom|limb|hte|all``: the paper's parametric identification
 (DESIGN §7) and the comfortable range of motion (issue 14).
 
-Thin: the trials, the analysis and the profile writes are ``kneeaan.calibration``'s. Here
+Thin: the trials, the analysis and the profile writes are ``kneeaan.workflows.calibration``'s. Here
 are the options, the operator's prompts and instructions (stderr), the live view and the
 output (a table on stderr, or one JSON object on stdout with ``--json``).
 """
@@ -65,7 +65,7 @@ def _options_model(model, given: dict, source: str, options: dict[str, str]):
 
 
 def _settings(trial_duration: float | None, repetitions: int | None):
-    from kneeaan.calibration import CalibrationSettings
+    from kneeaan.workflows.calibration import CalibrationSettings
 
     return _options_model(CalibrationSettings, {"trial_min_s": trial_duration,
                                                 "hte_repetitions": repetitions},
@@ -84,7 +84,7 @@ def _notify(message: str) -> None:
 
 def _run(backend: str, emg: str, realtime: bool | None, seed: int, yes: bool, settings,
          *, other_subject: bool = False, other_device: bool = False):
-    from kneeaan.calibration import CalibrationRun
+    from kneeaan.workflows.calibration import CalibrationRun
 
     return CalibrationRun(home=app_state.home, backend=backend, emg=emg, paced=realtime,
                           seed=seed, settings=settings, ask=_ask(yes), notify=_notify,
@@ -109,7 +109,7 @@ def _logs(from_log: list[str] | None, more: list[str] | None) -> list[Path] | No
 
 def _step(step: str, run, subject: str | None, logs: list[Path] | None,
           virtual_subject: str | None, accept=None, rom_settings=None):
-    from kneeaan import calibration, calibration_rom
+    from kneeaan.workflows import calibration
 
     view = None if logs is not None else _live(f"calibrate {step}" +
                                                 (f" · {subject}" if subject else ""))
@@ -120,8 +120,8 @@ def _step(step: str, run, subject: str | None, logs: list[Path] | None,
         if step == "exo":
             return calibration.calibrate_exo(run, from_logs=logs)
         if step == "rom":
-            return calibration_rom.calibrate_rom(
-                run, subject, settings=rom_settings or calibration_rom.RomSettings(),
+            return calibration.calibrate_rom(
+                run, subject, settings=rom_settings or calibration.RomSettings(),
                 from_logs=logs, virtual_subject=virtual_subject, accept=accept)
         if step == "limb":
             return calibration.calibrate_limb(run, subject, from_logs=logs,
@@ -218,7 +218,7 @@ def hte(
 
 
 def _rom_settings(margin_deg: float | None, duration: float | None):
-    from kneeaan.calibration_rom import RomSettings
+    from kneeaan.workflows.calibration.rom import RomSettings
 
     return _options_model(RomSettings, {"margin_deg": margin_deg, "duration_s": duration},
                           "kneeaan calibrate rom",
@@ -284,9 +284,9 @@ def all_steps(
     repetitions: int = _REPETITIONS,
 ) -> None:
     """Walk through exo, range of motion, limb and HTE calibration in order, with prompts."""
-    from kneeaan.calibration import CalibrationInterrupted
     from kneeaan.storage import ProfileStore
-    from kneeaan.virtual_subject import virtual_subject_for
+    from kneeaan.workflows.calibration import CalibrationInterrupted
+    from kneeaan.workflows.virtual_subject import virtual_subject_for
 
     store = ProfileStore(app_state.home)
     profile = store.load_subject(subject)  # refuse early: no profile, bad ID

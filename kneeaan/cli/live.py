@@ -1,6 +1,7 @@
 """What the therapist watches while the leg moves (rich, on stderr).
 
-:class:`LiveView` redraws about ten times a second from :class:`kneeaan.session.LiveSnapshot`:
+:class:`LiveView` redraws about ten times a second from
+:class:`kneeaan.workflows.session.LiveSnapshot`:
 θ vs θr (degrees, the unit of the user interface), τe, τ̂h, μA/μS/m, the mode, deadline
 misses, elapsed/remaining time with a progress bar and, when the session runs several trials
 (calibrations), a panel announcing the current one ("Extension assist: push up with the
@@ -24,7 +25,7 @@ from rich.table import Table
 
 from kneeaan.control.plan import parse_segment_message
 from kneeaan.report.digest import CONDITION_INSTRUCTIONS
-from kneeaan.session import LiveSnapshot, dominant_mode
+from kneeaan.workflows.session import LiveSnapshot, dominant_mode
 
 
 def _fmt(value: float, unit: str, width: int = 7, digits: int = 3) -> str:

@@ -74,7 +74,7 @@ class ConsoleOperator:
         """End the live view (the run is over)."""
         self._close_view()
 
-    # -- the Operator protocol of kneeaan.runner
+    # -- the Operator protocol of kneeaan.workflows.runner
     def instruct(self, index: int, total: int, label: str, step) -> None:
         self._close_view()
         if self.quiet:
@@ -218,8 +218,8 @@ def run(
 
     from kneeaan.config import format_validation_error
     from kneeaan.errors import ConfigError
-    from kneeaan.protocol import load_protocol
-    from kneeaan.runner import RunOptions, run_protocol
+    from kneeaan.workflows.protocol import load_protocol
+    from kneeaan.workflows.runner import RunOptions, run_protocol
 
     loaded = load_protocol(protocol)
     paced = (backend != "sim") if realtime is None else realtime

@@ -89,7 +89,7 @@ def session(
     from pydantic import ValidationError
 
     from kneeaan.config import format_validation_error
-    from kneeaan.session import DeviceSelection, SessionRequest, run_subject_session
+    from kneeaan.workflows.session import DeviceSelection, SessionRequest, run_subject_session
 
     faults = tuple(parse_sim_fault(text) for text in (sim_fault or ()))
     exercise = exercise_prescription(rom_deg, period_s, shape, hold_s, repetitions)

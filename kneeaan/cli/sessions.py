@@ -20,7 +20,7 @@ def list_logs(
 ) -> None:
     """List sessions: date, subject, mode, condition, exercise, preset, duration, status,
     safety events and path (crashed logs are listed, marked incomplete)."""
-    from kneeaan.sessions import list_sessions
+    from kneeaan.workflows.sessions import list_sessions
 
     entries = list_sessions(app_state.home, subject)
     if json_out:
@@ -46,9 +46,9 @@ def show(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Show one session: its catalogue entry, settings, summary metrics and events."""
-    from kneeaan.session_summary import summarize
-    from kneeaan.sessions import describe
     from kneeaan.storage import read_session_log
+    from kneeaan.workflows.session_summary import summarize
+    from kneeaan.workflows.sessions import describe
 
     data = read_session_log(log)
     entry = describe(log, data)
@@ -83,7 +83,7 @@ def archive(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Move session logs to <home>/archive/ (same relative path); nothing is deleted."""
-    from kneeaan.sessions import archive as archive_logs
+    from kneeaan.workflows.sessions import archive as archive_logs
 
     moves = archive_logs(app_state.home, list(logs))
     if json_out:

@@ -57,7 +57,7 @@ def simulate(
 
     from kneeaan.errors import ConfigError, check_option
     from kneeaan.hardware.sim import load_virtual_subject, parse_fault_spec
-    from kneeaan.simulate import CONTROLLERS, PdGains, default_log_path, run_simulation
+    from kneeaan.workflows.simulate import CONTROLLERS, PdGains, default_log_path, run_simulation
 
     check_option("--condition", condition, CONDITIONS)
     check_option("--controller", controller, CONTROLLERS)

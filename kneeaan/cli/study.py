@@ -52,11 +52,17 @@ def study(
     )
 
     from kneeaan.errors import ConfigError, check_option
-    from kneeaan.protocol import load_protocol
     from kneeaan.report.study import build_study_report
     from kneeaan.storage.paths import unique_stamped_path
-    from kneeaan.study import StudySpec, draw_subjects, load_cohort, parse_sweep, run_study
-    from kneeaan.study_state import StudyFolder
+    from kneeaan.workflows.protocol import load_protocol
+    from kneeaan.workflows.study import (
+        StudySpec,
+        draw_subjects,
+        load_cohort,
+        parse_sweep,
+        run_study,
+    )
+    from kneeaan.workflows.study_state import StudyFolder
 
     check_option("--preset", preset, ("paper", "safe", "both"))
     if workers < 1:

@@ -238,7 +238,7 @@ def show(
     profile = store.load_subject(subject_id)
     device = store.load_device(missing_ok=True)
     missing = {mode: list(profile.missing_calibrations(mode, device)) for mode in MODES}
-    from kneeaan.sessions import list_sessions
+    from kneeaan.workflows.sessions import list_sessions
 
     sessions = store.list_sessions(subject_id)
     entries = list_sessions(store.home, subject_id)

@@ -1,6 +1,6 @@
 """The dedicated real-time controller process and its shared-memory channel (DESIGN §4).
 
-The supervisor (``kneeaan.session``) starts the controller with
+The supervisor (``kneeaan.workflows.session``) starts the controller with
 :class:`ControllerProcess`; the child (:func:`controller_main`, ``multiprocessing`` spawn)
 receives only plain configuration (:class:`ControllerSpec`: the law's configuration as
 JSON, the backend options, the plan and the loop settings), builds the backend and the law

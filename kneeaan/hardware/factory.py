@@ -86,7 +86,7 @@ def make_backend(
         The actuator. A ``kneeaan.control.realtime.BackendSpec`` (anything with ``kind``,
         ``emg``, ``condition``, ``seed``, ``virtual_subject``, ``simulator`` and
         ``options``) is unpacked: its ``options`` carry the keyword arguments below by name
-        (``OPTION_KEYS``) as JSON data (``kneeaan.session.backend_options`` builds them
+        (``OPTION_KEYS``) as JSON data (``kneeaan.workflows.session.backend_options`` builds them
         from the device profile); ``hebi_group`` may still be given.
     emg : {"sim", "lsl"}
         The EMG source.

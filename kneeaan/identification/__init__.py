@@ -2,7 +2,7 @@
 Identification").
 
 Pure numerics: arrays in, frozen results out. The calibration workflow that records the
-trials and stores the results is ``kneeaan.calibration``.
+trials and stores the results is ``kneeaan.workflows.calibration``.
 """
 
 from kneeaan.identification.human_torque import (

@@ -15,10 +15,15 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from kneeaan.calibration import CalibrationSettings, analyse_exo, analyse_limb, hte_fit_data
 from kneeaan.errors import KneeaanError
 from kneeaan.model import KneeParams
 from kneeaan.report.figures import FIGURE_WIDTH_IN
+from kneeaan.workflows.calibration import (
+    CalibrationSettings,
+    analyse_exo,
+    analyse_limb,
+    hte_fit_data,
+)
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """The cohort report of a virtual study: side by side with the paper's published numbers.
 
-:func:`build_study_report` takes what :func:`kneeaan.study.run_study` returns and writes
+:func:`build_study_report` takes what :func:`kneeaan.workflows.study.run_study` returns and writes
 ``study.html`` (self-contained), ``study.json`` (every number, the paper's beside them, and
 the check of the paper's qualitative claims) and one PNG per figure.
 """
@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 
 from kneeaan.config import CONDITIONS  # noqa: E402
 from kneeaan.report import html, paper  # noqa: E402
-from kneeaan.study import ACTIVE_PHASE, PHASES, cohort_metrics, metric  # noqa: E402
+from kneeaan.workflows.study import ACTIVE_PHASE, PHASES, cohort_metrics, metric  # noqa: E402
 
 __all__ = ["StudyReport", "qualitative_claims", "build_study_report"]
 

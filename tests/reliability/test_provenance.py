@@ -115,7 +115,7 @@ def test_interrupted_calibration_step_in_run_saves_nothing(tmp_path):
 
 
 def _protocol(tmp_path):
-    from kneeaan.protocol import load_protocol
+    from kneeaan.workflows.protocol import load_protocol
 
     path = tmp_path / "exo-only.toml"
     path.write_text(EXO_PROTOCOL)
@@ -123,22 +123,27 @@ def _protocol(tmp_path):
 
 
 def _options():
-    from kneeaan.runner import RunOptions
+    from kneeaan.workflows.runner import RunOptions
 
     return RunOptions(paced=False, virtual_subject="paper-S1", handle_signals=False)
 
 
 def test_incomplete_calibration_step_stops_the_run_and_saves_nothing(tmp_path):
     from kneeaan.control.plan import SessionPlan
-    from kneeaan.inprocess import run_session_in_process
-    from kneeaan.runner import RunStopped, ScriptedOperator, latest_manifest, read_manifest
+    from kneeaan.workflows.inprocess import run_session_in_process
+    from kneeaan.workflows.runner import (
+        RunStopped,
+        ScriptedOperator,
+        latest_manifest,
+        read_manifest,
+    )
 
     def cut_short(plan, **kwargs):  # every session stops after its first trial
         return run_session_in_process(SessionPlan(segments=plan.segments[:1]), **kwargs)
 
     home = tmp_path / "home"
     operator = ScriptedOperator(answer=True)
-    from kneeaan.runner import run_protocol
+    from kneeaan.workflows.runner import run_protocol
 
     with pytest.raises(RunStopped, match="--resume") as stopped:
         run_protocol(home, _protocol(tmp_path), "R1", options=_options(), operator=operator,
@@ -151,9 +156,9 @@ def test_incomplete_calibration_step_stops_the_run_and_saves_nothing(tmp_path):
 
 
 def test_a_declined_calibration_result_repeats_the_step(tmp_path):
-    from kneeaan.inprocess import run_session_in_process
-    from kneeaan.runner import ScriptedOperator, run_protocol
     from kneeaan.storage import ProfileStore
+    from kneeaan.workflows.inprocess import run_session_in_process
+    from kneeaan.workflows.runner import ScriptedOperator, run_protocol
 
     answers = iter([False, True])  # decline the first result, accept the second
 
@@ -175,8 +180,8 @@ def test_a_declined_calibration_result_repeats_the_step(tmp_path):
 
 
 def test_a_declined_result_not_repeated_stops_the_run_and_saves_nothing(tmp_path):
-    from kneeaan.inprocess import run_session_in_process
-    from kneeaan.runner import RunStopped, ScriptedOperator, run_protocol
+    from kneeaan.workflows.inprocess import run_session_in_process
+    from kneeaan.workflows.runner import RunStopped, ScriptedOperator, run_protocol
 
     def answer(question: str) -> bool:  # decline the result, then decline the repeat
         return not question.startswith(("Accept the exo", "Repeat the exo step"))

@@ -11,7 +11,7 @@ in the protocol: the numbers do not depend on the executor, the number of worker
 order tasks finish in.
 
 Sessions run unpaced in the worker with the controller's own loop
-(:func:`kneeaan.inprocess.run_session_in_process`), identical to ``run_session --fast``.
+(:func:`kneeaan.workflows.inprocess.run_session_in_process`), identical to ``run_session --fast``.
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ from pydantic import Field
 
 from kneeaan.config import CONDITIONS, FrozenModel
 from kneeaan.errors import ConfigError, KneeaanError, check_option
-from kneeaan.protocol import PauseStep, Protocol, SessionStep, step_label
-from kneeaan.study_state import (
+from kneeaan.workflows.protocol import PauseStep, Protocol, SessionStep, step_label
+from kneeaan.workflows.study_state import (
     StudyFolder,
     keep_logs,
     safe_name,
@@ -260,9 +260,9 @@ def run_step_task(payload: dict) -> dict:
 
 
 def _run_step_task(payload: dict) -> dict:
-    from kneeaan.inprocess import run_session_in_process
-    from kneeaan.runner import RunOptions, ScriptedOperator, execute_step
     from kneeaan.storage import DeviceProfile, ProfileStore, SubjectProfile
+    from kneeaan.workflows.inprocess import run_session_in_process
+    from kneeaan.workflows.runner import RunOptions, ScriptedOperator, execute_step
 
     cpu0 = time.process_time()
     protocol = Protocol.model_validate(payload["protocol"])
@@ -390,7 +390,7 @@ def run_study(spec: StudySpec, *, workers: int = 2, scheduler: str | None = None
         ``progress(done, total, label)`` at the start (``done``: the tasks resumed) and
         after every task.
     out_dir : path, optional
-        The study's output folder (``kneeaan.study_state``): the spec, every finished
+        The study's output folder (``kneeaan.workflows.study_state``): the spec, every finished
         task's output and the session logs are kept there, and the tasks already finished
         there are not run again (resume). None: nothing is kept.
 

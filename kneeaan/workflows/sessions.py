@@ -15,8 +15,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from kneeaan.errors import DataError
-from kneeaan.session_summary import ROUTINE_EVENTS
 from kneeaan.storage import DataRoot, ProfileStore, read_session_log
+from kneeaan.workflows.session_summary import ROUTINE_EVENTS
 
 ARCHIVE_DIR = "archive"
 
@@ -46,7 +46,7 @@ class SessionEntry:
         The writer closed the file.
     end_reason : str
     safety_events : int
-        Events that are faults (not routine: see ``kneeaan.session_summary``).
+        Events that are faults (not routine: see ``kneeaan.workflows.session_summary``).
     ticks : int
     error : str or None
         Why the log could not be read (the other fields are then empty).

@@ -23,20 +23,18 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from kneeaan.calibration import (
-    CalibrationRun,
-    StepResult,
-    _device_exo,
-    _provenance,
-    _used_logs,
-    _virtual_subject,
-    read_trials,
-)
 from kneeaan.config import FrozenModel
 from kneeaan.control.plan import SessionPlan
 from kneeaan.errors import DataError
 from kneeaan.hardware.sim.therapist import TherapistHandSettings
 from kneeaan.trajectory import SinusoidReference
+from kneeaan.workflows.calibration.run import (
+    CalibrationRun,
+    identified_provenance,
+    saved_exo_params,
+    step_virtual_subject,
+)
+from kneeaan.workflows.calibration.trials import StepResult, read_trials, used_logs
 
 #: Least excursion of the leg a ROM measurement accepts, degrees.
 MIN_EXCURSION_DEG = 10.0
@@ -125,7 +123,7 @@ def analyse_rom(paths: Sequence[str | Path], settings: RomSettings,
         issues = [*issues, {"trial": None, "kind": "clipped", "message": (
             f"the range was cut to the device's joint range {b_lo:.1f}°–{b_hi:.1f}°")}]
     return StepResult(step="rom", values=values, fit=fit, issues=tuple(issues),
-                      logs=_used_logs(usable))
+                      logs=used_logs(usable))
 
 
 def calibrate_rom(run: CalibrationRun, subject_id: str, *,
@@ -161,9 +159,9 @@ def calibrate_rom(run: CalibrationRun, subject_id: str, *,
     store = run.store
     profile = store.load_subject(subject_id)
     device = store.load_device(missing_ok=True)
-    exo = _device_exo(store, "rom")
+    exo = saved_exo_params(store, "rom")
     if from_logs is None:
-        profile, subject = _virtual_subject(run, profile, virtual_subject)
+        profile, subject = step_virtual_subject(run, profile, virtual_subject)
         sim = run.backend == "sim"
         duration = settings.hand.duration_s() if sim else settings.duration_s
         mid = sum(device.theta_bounds) / 2
@@ -191,7 +189,7 @@ def calibrate_rom(run: CalibrationRun, subject_id: str, *,
     calibration = RomCalibration(
         rom_deg=tuple(values["rom_deg"]), measured_deg=tuple(values["measured_deg"]),
         margin_deg=settings.margin_deg,
-        provenance=_provenance(result.logs, {"lowpass_hz": settings.lowpass_hz,
+        provenance=identified_provenance(result.logs, {"lowpass_hz": settings.lowpass_hz,
                                              "n_samples": result.fit["n_samples"],
                                              "issues": len(result.issues)}))
     _, path = store.update_subject(  # under the profile lock: no lost update

@@ -1,6 +1,6 @@
 """Unpaced sessions in the calling process, with the controller's own loop code.
 
-:func:`kneeaan.session.run_session` spawns a controller process per session; on a loaded
+:func:`kneeaan.workflows.session.run_session` spawns a controller process per session; on a loaded
 2-core machine that costs about 1.8 s of CPU (interpreter, imports, solver load) before the
 first tick, which dominates a virtual study of many short sessions. Unpaced on the
 simulator there is no real time to protect, so :func:`run_session_in_process` runs the very
@@ -94,7 +94,7 @@ def run_session_in_process(
     Parameters
     ----------
     plan, law_config, log_path, attrs, backend, sim_attrs
-        As :func:`kneeaan.session.run_session`.
+        As :func:`kneeaan.workflows.session.run_session`.
     loop : LoopSettings
         Must be unpaced (``paced=False``).
     on_update, handle_signals
@@ -102,7 +102,7 @@ def run_session_in_process(
 
     Returns
     -------
-    kneeaan.session.SessionResult
+    kneeaan.workflows.session.SessionResult
 
     Raises
     ------
@@ -111,9 +111,9 @@ def run_session_in_process(
     NotCalibratedError
         The mode needs a calibration the law configuration lacks (nothing is logged).
     """
-    from kneeaan.session import LIMITS_REQUESTED, SessionResult, law_config_payload
-    from kneeaan.session_summary import summarize_log
     from kneeaan.storage import SessionLogWriter
+    from kneeaan.workflows.session import LIMITS_REQUESTED, SessionResult, law_config_payload
+    from kneeaan.workflows.session_summary import summarize_log
 
     del on_update, handle_signals
     if loop.paced:

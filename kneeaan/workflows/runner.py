@@ -1,8 +1,9 @@
 """Executing a protocol (``kneeaan run``): its steps in order, with a run manifest.
 
-:func:`run_protocol` runs the steps of a :class:`kneeaan.protocol.Protocol` for one subject:
-calibration steps call the calibration layer (:mod:`kneeaan.calibration`), session steps
-:func:`kneeaan.session.run_subject_session`, pauses wait (or ask). Before every step the
+:func:`run_protocol` runs the steps of a :class:`kneeaan.workflows.protocol.Protocol` for one
+subject:
+calibration steps call the calibration layer (:mod:`kneeaan.workflows.calibration`), session steps
+:func:`kneeaan.workflows.session.run_subject_session`, pauses wait (or ask). Before every step the
 operator sees its instruction and, unless ``--yes``, confirms. Which step produced which
 session log is recorded in a run manifest, JSON at
 ``<home>/subjects/<ID>/runs/<UTC stamp>-<protocol>.json``, rewritten atomically after every
@@ -25,11 +26,11 @@ from typing import Any, Literal, Protocol
 
 from pydantic import Field
 
-from kneeaan.calibration import CalibrationIncomplete, CalibrationInterrupted
 from kneeaan.config import FrozenModel
 from kneeaan.errors import ConfigError, KneeaanError, ProfileError
 from kneeaan.exercise import DEFAULT_DURATION_S
-from kneeaan.protocol import (
+from kneeaan.workflows.calibration import CalibrationIncomplete, CalibrationInterrupted
+from kneeaan.workflows.protocol import (
     ExoIdentificationStep,
     HteCalibrationStep,
     LimbIdentificationStep,
@@ -37,7 +38,7 @@ from kneeaan.protocol import (
     SessionStep,
     step_label,
 )
-from kneeaan.protocol import Protocol as ProtocolModel
+from kneeaan.workflows.protocol import Protocol as ProtocolModel
 
 __all__ = [
     "RUN_FORMAT", "StepRecord", "RunManifest", "RunOptions", "Operator", "ScriptedOperator",
@@ -240,7 +241,7 @@ class Operator(Protocol):
         """Wait ``seconds`` (a timed pause)."""
 
     # Optional, looked up with getattr: ``on_update(snapshot)`` receives the live snapshots
-    # of every session a step runs (``kneeaan.session.LiveSnapshot``), and
+    # of every session a step runs (``kneeaan.workflows.session.LiveSnapshot``), and
     # ``before_motion(index, total, label, step)`` is called right before a step that moves
     # the leg starts (after its prompt), e.g. for a countdown.
 
@@ -309,7 +310,7 @@ def session_metrics_json(summary: dict) -> dict:
 
 
 def _calibration_settings(step):
-    from kneeaan.calibration import CalibrationSettings
+    from kneeaan.workflows.calibration import CalibrationSettings
 
     if isinstance(step, ExoIdentificationStep | LimbIdentificationStep):
         # ``cycles`` of the lowest frequency set the trial length every frequency gets
@@ -357,7 +358,7 @@ def execute_step(home: Path, subject_id: str, index: int, step, options: RunOpti
     on_update = getattr(operator, "on_update", None)
     if isinstance(step, SessionStep):
         return _session_step(home, subject_id, step, options, seed, session_runner, on_update)
-    from kneeaan import calibration as cal
+    from kneeaan.workflows import calibration as cal
 
     def accept(result) -> bool:  # show the result before it is saved; no: repeat or stop
         operator.notify(cal.describe_result(result))
@@ -390,7 +391,7 @@ def execute_step(home: Path, subject_id: str, index: int, step, options: RunOpti
 
 def _session_step(home: Path, subject_id: str, step: SessionStep, options: RunOptions,
                   seed: int, session_runner, on_update=None) -> StepOutcome:
-    from kneeaan.session import SessionRequest, run_subject_session
+    from kneeaan.workflows.session import SessionRequest, run_subject_session
 
     given = {name: getattr(step, name) for name in ("p_a", "p_s", "r_th", "adaptation")
              if getattr(step, name) is not None}
@@ -460,7 +461,7 @@ def _check_virtual_subject(home: Path, subject_id: str, protocol: ProtocolModel,
     """Before the first step: a simulator run with the subject attached needs a virtual
     subject (``--virtual-subject`` is remembered in the profile)."""
     from kneeaan.storage import ProfileStore
-    from kneeaan.virtual_subject import virtual_subject_for
+    from kneeaan.workflows.virtual_subject import virtual_subject_for
 
     needs = any(not isinstance(s, ExoIdentificationStep | PauseStep) for s in protocol.steps)
     if options.backend != "sim" or not (needs or options.virtual_subject):
@@ -482,7 +483,7 @@ def run_protocol(home: Path, protocol: ProtocolModel, subject_id: str, *,
     home : Path
         Data root.
     protocol : Protocol
-        A validated protocol (``kneeaan.protocol.load_protocol``).
+        A validated protocol (``kneeaan.workflows.protocol.load_protocol``).
     subject_id : str
     options : RunOptions
     operator : Operator, optional
@@ -492,7 +493,7 @@ def run_protocol(home: Path, protocol: ProtocolModel, subject_id: str, *,
     resume : bool
         Continue the newest manifest of this protocol at its first unfinished step.
     session_runner : callable, optional
-        Runs each session (default ``kneeaan.session.run_session``).
+        Runs each session (default ``kneeaan.workflows.session.run_session``).
     on_step : callable, optional
         ``on_step(index, record)`` after every step.
 

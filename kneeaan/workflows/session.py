@@ -95,7 +95,7 @@ class SessionResult:
     log_path : Path
         The closed HDF5 session log.
     summary : dict
-        Summary metrics (see :func:`kneeaan.session_summary.summarize_log`).
+        Summary metrics (see :func:`kneeaan.workflows.session_summary.summarize_log`).
     end_reason : str
         Why the loop ended (``end of plan``, ``e-stop``, a fault...).
     completed : bool
@@ -209,9 +209,9 @@ def run_session(
         ``storage-full`` event logged where the disk allowed, the log left incomplete.
     """
     from kneeaan.hardware.watchdog import make_watchdog
-    from kneeaan.session_summary import summarize_log
     from kneeaan.storage import SessionLogWriter
     from kneeaan.storage.locks import DeviceLock, device_identity
+    from kneeaan.workflows.session_summary import summarize_log
 
     log_path = Path(log_path)
     if log_path.exists():
@@ -653,7 +653,7 @@ def run_subject_session(
     Mode, preset, p_a, p_s, R_th and adaptation come from the subject's profile unless
     ``request`` overrides them; the mode's calibrations must be present.
     ``session_runner`` (same signature as :func:`run_session`, default that function) runs
-    the session, e.g. :func:`kneeaan.inprocess.run_session_in_process` for studies.
+    the session, e.g. :func:`kneeaan.workflows.inprocess.run_session_in_process` for studies.
 
     Raises
     ------
@@ -669,7 +669,7 @@ def run_subject_session(
     from kneeaan.exercise import check_exercise, limits_from_law_config
     from kneeaan.storage import ProfileStore
     from kneeaan.storage.locks import device_identity
-    from kneeaan.virtual_subject import virtual_subject_for
+    from kneeaan.workflows.virtual_subject import virtual_subject_for
 
     store = ProfileStore(home)
     profile = store.load_subject(request.subject_id)
