@@ -46,10 +46,32 @@ def test_identification_plan_runs_whole_cycles_at_the_paper_frequencies():
 
 
 def test_hte_plan_has_a_lead_in_and_the_repetitions_per_condition():
-    plan = hte_plan(CalibrationSettings())
+    plan = hte_plan(CalibrationSettings(hte_pause_s=0))
     assert [s.condition for s in plan.segments] == ["R", "EA", "ER", "FA", "FR"]
     assert all(s.duration_s == pytest.approx(7 * 4.0) for s in plan.segments)
     assert all(s.reference.frequency_hz == 0.25 for s in plan.segments)
+    assert not any(s.is_pause for s in plan.segments)
+
+
+def test_hte_plan_pauses_between_conditions_holding_the_start_angle():
+    paused = hte_plan(CalibrationSettings())  # default: a 5 s pause
+    trials = [s for s in paused.segments if not s.is_pause]
+    assert trials == list(hte_plan(CalibrationSettings(hte_pause_s=0)).segments)
+    assert [s.label for s in paused.segments] == [
+        "hte-R", "pause-hte-EA", "hte-EA", "pause-hte-ER", "hte-ER", "pause-hte-FA",
+        "hte-FA", "pause-hte-FR", "hte-FR"]
+    for pause, after in zip(paused.segments[1::2], paused.segments[2::2], strict=True):
+        assert pause.duration_s == 5.0 and pause.condition == "R"  # the person relaxed
+        assert pause.next_condition == after.condition
+        t = np.linspace(0.0, 5.0, 101)
+        # held still where the next condition's reference starts (its minimum, 0.2 rad)
+        assert np.allclose(pause.reference.theta(t), after.reference.theta(0.0))
+        assert np.allclose(pause.reference.theta_dot(t), 0.0)
+    assert paused.duration_s == pytest.approx(5 * 28.0 + 4 * 5.0)
+    # a re-run of two conditions pauses between them too
+    again = hte_plan(CalibrationSettings(hte_pause_s=2.5), ("EA", "FR"))
+    assert [(s.label, s.duration_s) for s in again.segments] == [
+        ("hte-EA", 28.0), ("pause-hte-FR", 2.5), ("hte-FR", 28.0)]
 
 
 def test_settings_are_validated():
@@ -61,6 +83,8 @@ def test_settings_are_validated():
         CalibrationSettings(frequencies_hz=(0.1, -1.0))
     with pytest.raises(ValueError, match="extra"):
         CalibrationSettings(trial_min=3)
+    with pytest.raises(ValueError, match="hte_pause_s"):
+        CalibrationSettings(hte_pause_s=-1)
 
 
 def test_last_complete_trial_wins_else_the_longest_truncated():

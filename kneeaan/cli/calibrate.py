@@ -19,7 +19,8 @@ from kneeaan.cli.common import app_state, choice_option, emit_json, examples, st
 from kneeaan.config import validate
 from kneeaan.errors import ConfigError, KneeaanError
 
-_OPTION_OF_FIELD = {"hte_repetitions": "--repetitions", "trial_min_s": "--trial-duration"}
+_OPTION_OF_FIELD = {"hte_repetitions": "--repetitions", "trial_min_s": "--trial-duration",
+                    "hte_pause_s": "--pause"}
 
 _BACKEND = choice_option("sim", "--backend", allowed=("sim", "hebi"),
                          help="Actuator: the simulator or a HEBI module.")
@@ -43,6 +44,9 @@ _TRIAL_S = typer.Option(None, "--trial-duration", help="Least length of each ide
                         "trial, s (default 20; rounded up to whole cycles).")
 _SUBJECT = typer.Option(..., "--subject", help="Subject ID (needs a profile).")
 _REPETITIONS = typer.Option(None, "--repetitions", help="Cycles per HTE condition (default 6).")
+_PAUSE = typer.Option(None, "--pause", metavar="S", help="Pause before each HTE condition "
+                      "but the first, s: the leg rests while the next condition is "
+                      "announced (default 5; 0: none).")
 _OTHER_SUBJECT = typer.Option(False, "--allow-other-subject", help="Accept --from-log logs "
                               "recorded with another subject (recorded in the calibration's "
                               "provenance).")
@@ -64,11 +68,13 @@ def _options_model(model, given: dict, source: str, options: dict[str, str]):
         raise ConfigError(message) from None
 
 
-def _settings(trial_duration: float | None, repetitions: int | None):
+def _settings(trial_duration: float | None, repetitions: int | None,
+              pause: float | None = None):
     from kneeaan.workflows.calibration import CalibrationSettings
 
     return _options_model(CalibrationSettings, {"trial_min_s": trial_duration,
-                                                "hte_repetitions": repetitions},
+                                                "hte_repetitions": repetitions,
+                                                "hte_pause_s": pause},
                           "kneeaan calibrate", _OPTION_OF_FIELD)
 
 
@@ -208,11 +214,12 @@ def hte(
     subject: str = _SUBJECT, backend: str = _BACKEND, emg: str = _EMG,
     from_log: list[str] = _FROM_LOG, yes: bool = _YES, json_out: bool = _JSON,
     virtual_subject: str = _VIRTUAL, seed: int = _SEED, realtime: bool = _REALTIME,
-    repetitions: int = _REPETITIONS, other_subject: bool = _OTHER_SUBJECT,
+    repetitions: int = _REPETITIONS, pause: float = _PAUSE,
+    other_subject: bool = _OTHER_SUBJECT,
 ) -> None:
     """Calibrate the subject's human torque estimation (HTE) into their profile."""
     logs = _logs(from_log, more_logs)
-    run = _run(backend, emg, realtime, seed, yes, _settings(None, repetitions),
+    run = _run(backend, emg, realtime, seed, yes, _settings(None, repetitions, pause),
                other_subject=other_subject)
     _emit(_step("hte", run, subject, logs, virtual_subject), json_out)
 
@@ -281,7 +288,7 @@ def all_steps(
     subject: str = _SUBJECT, backend: str = _BACKEND, emg: str = _EMG, yes: bool = _YES,
     json_out: bool = _JSON, virtual_subject: str = _VIRTUAL, seed: int = _SEED,
     realtime: bool = _REALTIME, trial_duration: float = _TRIAL_S,
-    repetitions: int = _REPETITIONS,
+    repetitions: int = _REPETITIONS, pause: float = _PAUSE,
 ) -> None:
     """Walk through exo, range of motion, limb and HTE calibration in order, with prompts."""
     from kneeaan.storage import ProfileStore
@@ -292,7 +299,7 @@ def all_steps(
     profile = store.load_subject(subject)  # refuse early: no profile, bad ID
     # and before the exo step: no virtual subject for the steps with the subject attached
     virtual_subject_for(store, profile, virtual_subject, backend)
-    run = _run(backend, emg, realtime, seed, yes, _settings(trial_duration, repetitions))
+    run = _run(backend, emg, realtime, seed, yes, _settings(trial_duration, repetitions, pause))
     if not yes:
         run.accept = _accept_prompt(json_out)
     results = {}
@@ -332,7 +339,7 @@ _EXAMPLES = {
             "kneeaan calibrate rom --subject S1 --margin-deg 3 --yes --json"),
     "limb": ("kneeaan calibrate limb --subject S1 --virtual-subject paper-S1",
              "kneeaan calibrate limb --subject S1 --from-log subjects/S1/sessions/L.h5"),
-    "hte": ("kneeaan calibrate hte --subject S1 --repetitions 6",
+    "hte": ("kneeaan calibrate hte --subject S1 --repetitions 6 --pause 8",
             "kneeaan calibrate hte --subject S1 --from-log subjects/S1/sessions/T.h5 --json"),
     "all": ("kneeaan calibrate all --subject S1",
             "kneeaan calibrate all --subject S1 --virtual-subject paper-S2 --yes --json"),

@@ -5,9 +5,11 @@
 θ vs θr (degrees, the unit of the user interface), τe, τ̂h, μA/μS/m, the mode, deadline
 misses, elapsed/remaining time with a progress bar and, when the session runs several trials
 (calibrations), a panel announcing the current one ("Extension assist: push up with the
-robot") with the time left in it. :class:`ProgressLines` is the same information as plain
-lines for a log file or an unattended run (a line per trial and at least every
-``every_s`` seconds). Both learn of a new trial from its ``trial-start`` event
+robot") with the time left in it; during a pause between trials the panel announces the
+next one with a countdown ("Next: Extension assist — push up with the robot, in 3 s").
+:class:`ProgressLines` is the same information as plain lines for a log file or an
+unattended run (a line per trial and per pause, and at least every ``every_s`` seconds).
+Both learn of a new trial or pause from its ``trial-start`` event
 (:func:`kneeaan.control.plan.parse_segment_message`).
 """
 
@@ -24,7 +26,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from kneeaan.control.plan import parse_segment_message
-from kneeaan.report.digest import CONDITION_INSTRUCTIONS
+from kneeaan.report.digest import CONDITION_INSTRUCTIONS, next_condition_announcement
 from kneeaan.workflows.session import LiveSnapshot, dominant_mode
 
 
@@ -39,15 +41,18 @@ def _deg(value) -> float:
 
 
 class Trial:
-    """The trial a session is in, as its ``trial-start`` event told.
+    """The trial (or pause) a session is in, as its ``trial-start`` event told.
 
     Attributes
     ----------
     number : int
-        1-based count of the trials seen in this session.
+        1-based count of the trials seen in this session (a pause: the number of the
+        trial it leads to).
     t0_s : float
         Session time of its start, s.
     label, condition : str
+    next_condition : str or None
+        A pause: the condition of the trial after it; None for a trial.
     duration_s : float
         Planned length, s (NaN when the event does not say).
     """
@@ -57,10 +62,22 @@ class Trial:
         self.t0_s = t0_s
         self.label = str(fields.get("label", ""))
         self.condition = str(fields.get("condition", ""))
+        self.next_condition = str(fields["next"]) if "next" in fields else None
         duration = fields.get("duration_s")
         self.duration_s = float(duration) if isinstance(duration, float) else math.nan
         frequency = fields.get("frequency_hz")
         self.frequency_hz = float(frequency) if isinstance(frequency, float) else math.nan
+
+    @property
+    def is_pause(self) -> bool:
+        return self.next_condition is not None
+
+    def announcement(self, elapsed_s: float) -> str:
+        """What to show at session time ``elapsed_s``: a pause's countdown to the next
+        condition, else :attr:`instruction`."""
+        if self.is_pause:
+            return next_condition_announcement(self.next_condition, self.left_s(elapsed_s))
+        return self.instruction
 
     @property
     def instruction(self) -> str:
@@ -78,27 +95,32 @@ class Trial:
 
 
 class TrialTracker:
-    """Follows the trials of one session from its snapshots' recent events."""
+    """Follows the trials and pauses of one session from its snapshots' recent events."""
 
     def __init__(self) -> None:
         self.current: Trial | None = None
         self._seen: set[float] = set()
+        self._trials = 0
 
-    def update(self, snap: LiveSnapshot) -> Trial | None:
-        """The trial that started since the last snapshot, if one did (else None)."""
-        new = None
+    def update(self, snap: LiveSnapshot) -> list[Trial]:
+        """The trials and pauses that started since the last snapshot, in order (a short
+        pause may start and end between two snapshots of an unpaced run)."""
+        new = []
         for t_s, kind, message in snap.recent_events:
             if kind == "trial-start" and t_s not in self._seen:
                 self._seen.add(t_s)
-                new = Trial(len(self._seen), t_s, parse_segment_message(message))
-        if new is not None:
-            self.current = new
+                fields = parse_segment_message(message)
+                if "next" not in fields:
+                    self._trials += 1
+                new.append(Trial(self._trials + ("next" in fields), t_s, fields))
+        if new:
+            self.current = new[-1]
         return new
 
     def several(self, snap: LiveSnapshot) -> bool:
         """True when the plan holds more than the current trial (worth announcing)."""
         trial = self.current
-        return trial is not None and (trial.number > 1 or (
+        return trial is not None and (trial.number > 1 or trial.is_pause or (
             math.isfinite(trial.duration_s) and snap.total_s > trial.duration_s + 1e-6))
 
 
@@ -112,7 +134,7 @@ class LiveView:
     title : str
         Shown above the table (subject, mode, condition).
     on_trial : callable(Trial), optional
-        Called when a new trial starts (``kneeaan run`` prints a line that stays).
+        Called when a new trial or pause starts (``kneeaan run`` prints a line that stays).
     """
 
     def __init__(self, console: Console, title: str,
@@ -140,9 +162,9 @@ class LiveView:
     def update(self, snap: LiveSnapshot) -> None:
         """Redraw from one snapshot (the ``on_update`` callback of ``run_session``)."""
         self.last_elapsed_s = snap.elapsed_s
-        new = self.trials.update(snap)
-        if new is not None and self.on_trial is not None and self.trials.several(snap):
-            self.on_trial(new)
+        for new in self.trials.update(snap):
+            if self.on_trial is not None and self.trials.several(snap):
+                self.on_trial(new)
         self.progress.update(self.task, total=max(snap.total_s, 1e-9),
                              completed=min(snap.elapsed_s, snap.total_s),
                              elapsed=f"{snap.elapsed_s:.1f} s",
@@ -154,6 +176,10 @@ class LiveView:
         trial = self.trials.current
         if trial is None or not self.trials.several(snap):
             return None
+        if trial.is_pause:
+            return Panel(f"[bold]{trial.announcement(snap.elapsed_s)}[/]\nthe leg rests; "
+                         "get ready", border_style="yellow",
+                         title=f"pause before trial {trial.number}", title_align="left")
         left = trial.left_s(snap.elapsed_s)
         tail = f"{left:.0f} s left in this trial" if math.isfinite(left) else ""
         return Panel(f"[bold]{trial.instruction}[/]\n{tail}", border_style="cyan",
@@ -194,7 +220,8 @@ class LiveView:
 class ProgressLines:
     """The live view as plain lines (stderr not a terminal, unattended runs).
 
-    A line when a trial of a multi-trial session starts, and one at least every ``every_s``
+    A line when a trial of a multi-trial session starts, one when a pause between its
+    trials starts (the next condition with the countdown), and one at least every ``every_s``
     seconds of wall time with the session time run, the mode and the deadline misses.
 
     Parameters
@@ -220,9 +247,13 @@ class ProgressLines:
         """Print what is due for this snapshot (the ``on_update`` callback)."""
         self.last_elapsed_s = snap.elapsed_s
         now = self.clock()
-        new = self.trials.update(snap)
-        if new is not None and self.trials.several(snap):
-            self.write(f"  trial {new.number}: {new.instruction}")
+        announced = False
+        for new in self.trials.update(snap):
+            if self.trials.several(snap):
+                self.write(f"  {new.announcement(new.t0_s)}" if new.is_pause else
+                           f"  trial {new.number}: {new.instruction}")
+                announced = True
+        if announced:
             self._last_line = now
         elif now - self._last_line >= self.every_s:
             share = 100.0 * snap.elapsed_s / snap.total_s if snap.total_s > 0 else 0.0

@@ -63,7 +63,10 @@ class ConsoleOperator:
         self._view.update(snap)
 
     def _announce(self, trial) -> None:
-        stderr_console.print(f"[bold cyan]▶ trial {trial.number}: {trial.instruction}[/]")
+        if trial.is_pause:
+            stderr_console.print(f"[bold yellow]⏸ {trial.announcement(trial.t0_s)}[/]")
+        else:
+            stderr_console.print(f"[bold cyan]▶ trial {trial.number}: {trial.instruction}[/]")
 
     def _close_view(self) -> None:
         view, self._view = self._view, None
@@ -148,9 +151,12 @@ def _what_happens(step) -> str:
         freqs = ", ".join(f"{f:g}" for f in step.frequencies_hz)
         return f"Identification with {who}: the knee follows a sine at {freqs} Hz."
     if kind == "hte-calibration":
+        pause_s = step.resolved_pause_s
+        pause = (f"a {pause_s:g} s pause before each announces it" if pause_s
+                 else "each announced as it starts")
         lines = [f"HTE calibration: {len(step.conditions)} conditions of {step.repetitions} "
-                 "repetitions, each announced as it starts (its first cycle is for getting "
-                 "ready and is not analysed):"]
+                 f"repetitions, {pause} (its first cycle is for getting ready and is not "
+                 "analysed):"]
         lines += [f"  {c}: {CONDITION_INSTRUCTIONS.get(c, c)}" for c in step.conditions]
         return "\n".join(lines)
     if kind == "session":

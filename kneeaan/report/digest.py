@@ -41,15 +41,32 @@ MODE_NAMES = {
     "pd": "PD position control",
     "none": "no controller (free swing)",
 }
-#: What the subject is asked to do in each involvement condition (shown by the live view,
-#: ``kneeaan run`` and the report).
-CONDITION_INSTRUCTIONS = {
-    "R": "Relax: let the robot move your leg",
-    "EA": "Extension assist: push up with the robot",
-    "ER": "Extension resist: push down against the robot as it lifts",
-    "FA": "Flexion assist: pull down with the robot",
-    "FR": "Flexion resist: push up against the robot as it lowers",
+#: The involvement conditions by name, and what the subject is asked to do in each.
+CONDITION_NAMES = {
+    "R": "Relax", "EA": "Extension assist", "ER": "Extension resist",
+    "FA": "Flexion assist", "FR": "Flexion resist",
 }
+CONDITION_ACTIONS = {
+    "R": "let the robot move your leg",
+    "EA": "push up with the robot",
+    "ER": "push down against the robot as it lifts",
+    "FA": "pull down with the robot",
+    "FR": "push up against the robot as it lowers",
+}
+#: The instruction of each condition, ``Name: action`` (shown by the live view, ``kneeaan
+#: run`` and the report).
+CONDITION_INSTRUCTIONS = {c: f"{CONDITION_NAMES[c]}: {CONDITION_ACTIONS[c]}"
+                          for c in CONDITION_NAMES}
+
+
+def next_condition_announcement(condition: str, in_s: float) -> str:
+    """What a pause before a condition announces, e.g. ``Next: Extension assist — push up
+    with the robot, in 3 s`` (``in_s`` rounded up to whole seconds)."""
+    if condition in CONDITION_NAMES:
+        what = f"{CONDITION_NAMES[condition]} — {CONDITION_ACTIONS[condition]}"
+    else:
+        what = condition
+    return f"Next: {what}, in {max(math.ceil(in_s - 1e-9), 0):d} s"
 
 #: Modes whose log holds the FLA's μA and μS.
 FLA_MODES = ("aan", "passive", "assist", "safety")

@@ -94,6 +94,16 @@ class HteCalibrationStep(_Step):
     kind: Literal["hte-calibration"]
     conditions: tuple[Condition, ...] = Field(("R", "EA", "ER", "FA", "FR"), min_length=1)
     repetitions: int = Field(6, ge=1, le=50, description="4 s repetitions per condition")
+    pause_s: float | None = Field(None, ge=0, le=60, description="pause before each "
+                                  "condition but the first, s (None: the calibration's "
+                                  "default; 0: none)")
+
+    @property
+    def resolved_pause_s(self) -> float:
+        """The pause before each condition, s (the calibration default when not set)."""
+        from kneeaan.workflows.calibration.settings import CalibrationSettings
+
+        return CalibrationSettings().hte_pause_s if self.pause_s is None else self.pause_s
 
 
 class SessionStep(_Step):

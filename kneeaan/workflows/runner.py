@@ -317,7 +317,8 @@ def _calibration_settings(step):
         # (whole cycles), as CalibrationSettings.trial_min_s does
         return CalibrationSettings(frequencies_hz=step.frequencies_hz,
                                    trial_min_s=step.cycles / min(step.frequencies_hz))
-    return CalibrationSettings(hte_conditions=step.conditions, hte_repetitions=step.repetitions)
+    return CalibrationSettings(hte_conditions=step.conditions, hte_repetitions=step.repetitions,
+                               hte_pause_s=step.resolved_pause_s)
 
 
 def execute_step(home: Path, subject_id: str, index: int, step, options: RunOptions,

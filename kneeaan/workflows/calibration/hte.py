@@ -44,14 +44,17 @@ def hte_plan(settings: CalibrationSettings,
              conditions: Sequence[str] | None = None, reference=None) -> SessionPlan:
     """The HTE trials: per condition a lead-in plus ``hte_repetitions`` cycles of
     ``reference`` (the subject's exercise; default the paper's sine at
-    ``hte_frequency_hz``, which must be the reference's frequency)."""
+    ``hte_frequency_hz``, which must be the reference's frequency), with a pause of
+    ``hte_pause_s`` before every condition but the first (the leg held at the reference's
+    start angle while the next condition is announced; labels ``pause-hte-<C>``, which
+    the analysis skips). Every condition starts its reference at phase 0."""
     conds = settings.hte_conditions if conditions is None else tuple(conditions)
     f = settings.hte_frequency_hz
     reference = reference if reference is not None else SinusoidReference(frequency_hz=f)
     cycles = settings.hte_lead_in_cycles + settings.hte_repetitions
     return SessionPlan(segments=tuple(
         Segment(label=f"hte-{c}", duration_s=cycles / f, reference=reference, condition=c)
-        for c in conds))
+        for c in conds)).with_pauses(settings.hte_pause_s)
 
 
 def select_hte_trials(trials: Sequence[LoggedTrial], settings: CalibrationSettings) -> Selection:
@@ -241,10 +244,12 @@ def calibrate_hte(run: CalibrationRun, subject_id: str, *,
                        "reference": exercise.reference.model_dump(mode="json")})
         check_exercise(exercise, limits_from_law_config(
             law, current.rom.rom_rad if current.rom is not None else None))
+        pause = (f" Before each condition the leg rests for {settings.hte_pause_s:g} s while "
+                 "the next one is announced." if settings.hte_pause_s > 0 else "")
         run.notify(
             "HTE trials: the exoskeleton follows the movement stiffly. Per condition, ask "
             "the subject to: R relax; EA help the extension (lifting); ER resist the "
-            "extension; FA help the flexion (lowering); FR resist the flexion.")
+            "extension; FA help the flexion (lowering); FR resist the flexion." + pause)
         return run_with_repeats(
             run, lambda conds: hte_plan(settings, conds, exercise.reference),
             lambda paths: select_hte_trials(read_trials(paths, "hte", origin)[0], settings),

@@ -82,6 +82,10 @@ class CalibrationSettings(FrozenModel):
     hte_lead_in_cycles : int
         Cycles run before the repetitions of each condition and not analysed (the person
         changes behaviour, the envelope filter settles).
+    hte_pause_s : float
+        Pause before each HTE condition but the first, s: the leg held still at the
+        reference's start angle, the person relaxed, while the next condition is announced
+        with a countdown (0: the conditions run back to back). Not analysed.
     hte_w_theta : float
         Tracking weight of the MPC during the HTE trials, 1/rad² ("high").
     hte_preset : {"paper", "safe"}
@@ -117,6 +121,7 @@ class CalibrationSettings(FrozenModel):
     hte_repetitions: int = Field(6, ge=1)
     hte_frequency_hz: float = Field(0.25, gt=0)
     hte_lead_in_cycles: int = Field(1, ge=0)
+    hte_pause_s: float = Field(5.0, ge=0, le=60)
     hte_w_theta: float = Field(1e5, gt=0)
     hte_preset: Literal["paper", "safe"] = "paper"
     envelope_lowpass_hz: float = Field(2.0, gt=0)
