@@ -106,6 +106,15 @@ def _live(title: str):
     return LiveView(stderr_console, title)
 
 
+def _on_update(view):
+    """The sessions' ``on_update``: the live view's, else a line when the MPC compiles."""
+    if view is not None:
+        return view.update
+    from kneeaan.cli.live import CompileNotice
+
+    return CompileNotice(_notify)
+
+
 def _logs(from_log: list[str] | None, more: list[str] | None) -> list[Path] | None:
     if more and not from_log:
         raise ConfigError(f"unexpected argument(s) {' '.join(more)}: session logs are given "
@@ -119,8 +128,9 @@ def _step(step: str, run, subject: str | None, logs: list[Path] | None,
 
     view = None if logs is not None else _live(f"calibrate {step}" +
                                                 (f" · {subject}" if subject else ""))
+    if logs is None:
+        run.on_update = _on_update(view)
     if view is not None:
-        run.on_update = view.update
         view.__enter__()
     try:
         if step == "exo":
@@ -137,7 +147,7 @@ def _step(step: str, run, subject: str | None, logs: list[Path] | None,
     finally:
         if view is not None:
             view.__exit__(None, None, None)
-            run.on_update = None
+        run.on_update = None
 
 
 def _show(result) -> None:

@@ -10,7 +10,10 @@ next one with a countdown ("Next: Extension assist — push up with the robot, i
 :class:`ProgressLines` is the same information as plain lines for a log file or an
 unattended run (a line per trial and per pause, and at least every ``every_s`` seconds).
 Both learn of a new trial or pause from its ``trial-start`` event
-(:func:`kneeaan.control.plan.parse_segment_message`).
+(:func:`kneeaan.control.plan.parse_segment_message`). Before the first tick, a controller
+compiling its MPC (a cold cache: tens of seconds) is announced by all three, as ``kneeaan
+bench`` does: "compiling the MPC (once, ≈ 40 s)" (:class:`CompileNotice` alone when there
+is no live view).
 """
 
 from __future__ import annotations
@@ -38,6 +41,29 @@ def _fmt(value: float, unit: str, width: int = 7, digits: int = 3) -> str:
 
 def _deg(value) -> float:
     return math.degrees(float(value))
+
+
+def compile_notice(estimate_s: float) -> str:
+    """The line announcing a first build of the MPC (its estimated time, s)."""
+    return f"compiling the MPC (once, ≈ {max(estimate_s, 1):.0f} s)"
+
+
+class CompileNotice:
+    """An ``on_update`` callback that only announces a first build of the MPC (a line per
+    session that compiles), for runs without a live view.
+
+    Parameters
+    ----------
+    write : callable(str)
+        Prints one line.
+    """
+
+    def __init__(self, write: Callable[[str], None]):
+        self.write = write
+
+    def __call__(self, snap: LiveSnapshot) -> None:
+        if snap.compile_estimate_s > 0:
+            self.write(compile_notice(snap.compile_estimate_s))
 
 
 class Trial:
@@ -162,6 +188,8 @@ class LiveView:
     def update(self, snap: LiveSnapshot) -> None:
         """Redraw from one snapshot (the ``on_update`` callback of ``run_session``)."""
         self.last_elapsed_s = snap.elapsed_s
+        if snap.compile_estimate_s > 0:  # a line that stays, above the live display
+            self.console.print(compile_notice(snap.compile_estimate_s), highlight=False)
         for new in self.trials.update(snap):
             if self.on_trial is not None and self.trials.several(snap):
                 self.on_trial(new)
@@ -192,7 +220,9 @@ class LiveView:
         table.add_column(justify="right", style="bold")
         table.add_column()
         if snap is None or snap.record is None:
-            table.add_row("status", "starting the controller…", "", "")
+            status = (compile_notice(snap.compile_estimate_s) + "…" if snap is not None
+                      and snap.compile_estimate_s > 0 else "starting the controller…")
+            table.add_row("status", status, "", "")
             return Group(table, self.progress)
         r = snap.record
         c = snap.counters
@@ -247,6 +277,10 @@ class ProgressLines:
         """Print what is due for this snapshot (the ``on_update`` callback)."""
         self.last_elapsed_s = snap.elapsed_s
         now = self.clock()
+        if snap.compile_estimate_s > 0:
+            self.write(f"  {compile_notice(snap.compile_estimate_s)}")
+            self._last_line = now
+            return
         announced = False
         for new in self.trials.update(snap):
             if self.trials.several(snap):

@@ -337,8 +337,9 @@ class ControlLaw:
 
     # ------------------------------------------------------------------ build
     @classmethod
-    def from_config(cls, cfg: LawConfig) -> ControlLaw:
-        """Build the law (and its MPC solver, for the MPC modes).
+    def from_config(cls, cfg: LawConfig, *, on_compile=None) -> ControlLaw:
+        """Build the law (and its MPC solver, for the MPC modes); ``on_compile(estimate_s)``
+        before the MPC is compiled (a first build, see ``MpcSolver.build``).
 
         Raises
         ------
@@ -349,7 +350,7 @@ class ControlLaw:
                              has_hte=cfg.hte is not None)
         solver = None
         if cfg.mode in MPC_MODES:
-            solver = MpcSolver.build(cfg.solver_settings(), cfg.knee)
+            solver = MpcSolver.build(cfg.solver_settings(), cfg.knee, on_compile=on_compile)
         return cls(cfg, solver)
 
     # ------------------------------------------------------------------ state

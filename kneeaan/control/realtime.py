@@ -212,6 +212,7 @@ STATUS_DTYPE = np.dtype([
     ("skipped_deadlines", "u8"),
     ("max_lateness_ns", "i8"),
     ("events_dropped", "u8"),
+    ("compile_estimate_s", "f8"),  # > 0 while the controller compiles its MPC (a first build)
     ("error_type", "S64"),
     ("error", "S1024"),
     ("end_reason", "S480"),
@@ -381,7 +382,7 @@ def law_limits(law_config: dict[str, Any], backend: BackendSpec,
 
 
 def build_law(law_config: dict[str, Any], *, paced: bool = True,
-              ceiling: Ceiling | None = None):
+              ceiling: Ceiling | None = None, on_compile=None):
     """Build the control law from its JSON configuration (``ControlLaw.from_config``).
 
     Unpaced (``paced=False``) there is no real time to overrun: the MPC's wall-clock solve
@@ -391,6 +392,8 @@ def build_law(law_config: dict[str, Any], *, paced: bool = True,
     With ``ceiling`` (the actuator's, ``kneeaan.limits``) the safety supervisor's torque
     clamp is the smaller of the configured limit and the ceiling, whatever the
     configuration says: the independent clamp holds even when a file is wrong.
+
+    ``on_compile(estimate_s)`` is called before the MPC is compiled (a first build).
     """
     from kneeaan.control.law import ControlLaw, LawConfig
 
@@ -402,7 +405,7 @@ def build_law(law_config: dict[str, Any], *, paced: bool = True,
         update["tau_limit_nm"] = ceiling.torque_nm
     if update:
         cfg = cfg.model_copy(update={"safety": cfg.safety.model_copy(update=update)})
-    return ControlLaw.from_config(cfg)
+    return ControlLaw.from_config(cfg, on_compile=on_compile)
 
 
 def build_backend(spec: BackendSpec):
@@ -708,7 +711,8 @@ def controller_main(spec_json: str, names: dict[str, str]) -> None:
     backend = None
     try:
         spec = ControllerSpec.model_validate_json(spec_json)
-        law = build_law(spec.law, paced=spec.loop.paced, ceiling=backend_ceiling(spec.backend))
+        law = build_law(spec.law, paced=spec.loop.paced, ceiling=backend_ceiling(spec.backend),
+                        on_compile=lambda s: channel.set("compile_estimate_s", float(s)))
         backend = build_backend(spec.backend)
         backend.open()
         loop = RealtimeLoop(spec, law, backend, channel)
@@ -809,7 +813,8 @@ class ControllerProcess:
         timeout_s : float, optional
             Default: ``spec.loop.ready_timeout_s``.
         poll : callable, optional
-            Called about every 10 ms while waiting (e.g. to keep a spinner alive).
+            Called about every 10 ms while waiting (e.g. to keep a spinner alive); see
+            :attr:`compile_estimate_s` for a first build of the MPC.
         """
         deadline = time.monotonic() + (timeout_s or self.spec.loop.ready_timeout_s)
         while True:
@@ -831,6 +836,12 @@ class ControllerProcess:
             if poll is not None:
                 poll()
             time.sleep(0.01)
+
+    @property
+    def compile_estimate_s(self) -> float:
+        """Estimated compile time of the MPC the controller is building, s (0: none, it
+        came from the cache or is not built yet)."""
+        return float(self.channel.get("compile_estimate_s"))
 
     def go(self) -> None:
         """Let the ready controller start its loop, and keep the heartbeat going.

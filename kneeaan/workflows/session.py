@@ -75,6 +75,9 @@ class LiveSnapshot:
         The last few (t_s, kind, message).
     stopping : bool
         A safe stop has been requested.
+    compile_estimate_s : float
+        Before the first tick: the controller is compiling its MPC (a first build, not
+        cached), which should take about this long, s; 0 otherwise.
     """
 
     record: Any
@@ -84,6 +87,7 @@ class LiveSnapshot:
     counters: dict
     recent_events: tuple
     stopping: bool
+    compile_estimate_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -235,9 +239,19 @@ def run_session(
     started = False
     sink = None
 
+    compiling = False
+
     def interrupted_before_start() -> None:
+        nonlocal compiling
         if signals.received:  # while the controller was being built: nothing moved
             raise KeyboardInterrupt(signals.received)
+        estimate = controller.compile_estimate_s
+        if on_update is not None and estimate > 0 and not compiling:
+            compiling = True  # a first build of the MPC: tens of seconds before a tick
+            on_update(LiveSnapshot(record=None, elapsed_s=0.0, total_s=plan.duration_s,
+                                   mode=str(attrs.get("mode", "")), counters={},
+                                   recent_events=(), stopping=False,
+                                   compile_estimate_s=estimate))
 
     outlet = None
     if lsl_outlet is not None:
