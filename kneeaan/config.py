@@ -5,9 +5,9 @@ Each component owns its own frozen settings model (``MpcSettings`` in ``kneeaan.
 typo in a file fails at load with the field named, not at minute 20 of a session.
 """
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
 
-from kneeaan.errors import ConfigError
+from kneeaan.errors import ConfigError, allowed_values
 
 
 class FrozenModel(BaseModel):
@@ -45,6 +45,27 @@ def format_validation_error(err: ValidationError, source: str) -> str:
         given_txt = "" if isinstance(given, dict) else f" (got {given!r})"
         parts.append(f"{loc + ': ' if loc else ''}{plain_message(e)}{given_txt}")
     return f"{source}: " + "; ".join(parts)
+
+
+def any_case(*allowed: str, aliases: dict[str, str] | None = None) -> BeforeValidator:
+    """A field validator for a choice written by a person (a profile, a protocol): any
+    case of ``allowed`` (``AAN`` is ``aan``, ``ea`` is ``EA``) or of an alias (``f`` is
+    ``female``) becomes its canonical spelling, as on the command line; anything else is
+    refused naming the allowed values (one line, no pydantic wording).
+
+    Use as ``Annotated[Literal["aan", ...], any_case("aan", ...)]``.
+    """
+    canonical = {value.lower(): value for value in allowed}
+    canonical.update({k.lower(): v for k, v in (aliases or {}).items()})
+    extra = f", or {'/'.join(aliases)}" if aliases else ""
+
+    def canon(value):
+        found = canonical.get(value.strip().lower()) if isinstance(value, str) else None
+        if found is None:
+            raise ValueError(f"allowed values are {allowed_values(allowed)} (any case{extra})")
+        return found
+
+    return BeforeValidator(canon)
 
 
 def plain_message(error: dict) -> str:

@@ -77,10 +77,13 @@ class ExercisePrescription(FrozenModel):
     @field_validator("shape")
     @classmethod
     def _known_shape(cls, value):
-        if value is not None and value not in SHAPES and not value.lower().endswith(".csv"):
-            raise ValueError(f"shape must be one of {', '.join(SHAPES)} or a .csv file, "
-                             f"got {value!r}")
-        return value
+        if value is None or value.lower().endswith(".csv"):
+            return value  # a file name keeps its case
+        canonical = {shape.lower(): shape for shape in SHAPES}.get(value.strip().lower())
+        if canonical is None:
+            raise ValueError(f"shape must be one of {', '.join(SHAPES)} (any case) or a .csv "
+                             f"file, got {value!r}")
+        return canonical
 
     @model_validator(mode="after")
     def _one_length(self):

@@ -119,3 +119,34 @@ def test_unknown_virtual_subject_exit_2(cli):
     assert_one_line_error(*cli("subject", "new", "V1", "--from-virtual", "paper-S9"),
                           "paper-S1", "paper-S9")
     assert not (cli.home / "subjects").exists() and not (cli.home / "device").exists()
+
+
+def test_profile_choices_in_any_case_through_the_console_script(tmp_path):
+    """A person's profile TOML may spell choices in any case, as the CLI does; an invalid
+    one is a one-line error naming the field and the allowed values (exit 2)."""
+    from console import assert_one_line_error as one_line
+    from console import run_kneeaan
+
+    home = tmp_path / "home"
+    assert run_kneeaan(home, "subject", "new", "P1").code == 0
+    path = home / "subjects" / "P1" / "profile.toml"
+    text = path.read_text()
+    for old, new in (('sex = "unspecified"', 'sex = "F"'), ('mode = "aan"', 'mode = "AAN"'),
+                     ('preset = "safe"', 'preset = "Safe"')):
+        assert old in text
+        text = text.replace(old, new)
+    path.write_text(text + '\n[exercise]\nshape = "Min-Jerk"\nhold_s = 0.5\n'
+                    if "[exercise]" not in text else
+                    text.replace("[exercise]", '[exercise]\nshape = "Min-Jerk"\nhold_s = 0.5'))
+    shown = run_kneeaan(home, "subject", "show", "P1", "--json")
+    assert shown.code == 0, shown.stderr
+    profile = json.loads(shown.stdout)["profile"]
+    assert profile["sex"] == "female" and profile["exercise"]["shape"] == "min-jerk"
+    assert (profile["controller"]["mode"], profile["controller"]["preset"]) == ("aan", "safe")
+    path.write_text(path.read_text().replace('mode = "AAN"', 'mode = "turbo"'))
+    before = path.read_bytes()
+    bad = run_kneeaan(home, "subject", "show", "P1")
+    one_line(bad, mentions="controller.mode: allowed values are 'aan', 'passive'")
+    assert "any case" in bad.stderr and "'turbo'" in bad.stderr
+    assert "Input should" not in bad.stderr and "Value error" not in bad.stderr
+    assert path.read_bytes() == before

@@ -72,7 +72,7 @@ def test_subject_id_rejects_path_tricks_and_bad_characters(bad_id):
         ("age_years", 200, "less than or equal to 120"),
         ("height_cm", 20, "greater than or equal to 50"),
         ("controller", {"p_a": 1.5}, "less than or equal to 1"),
-        ("controller", {"preset": "fast"}, "'safe' or 'paper'"),
+        ("controller", {"preset": "fast"}, "'safe' and 'paper' (any case)"),
         ("controller", {"mode": "turbo"}, "aan"),
         ("schema_version", 2, "1"),
         ("colour", "red", "Extra inputs are not permitted"),
@@ -83,6 +83,18 @@ def test_invalid_fields_name_the_problem(field, value, fragment):
         SubjectProfile(subject_id="S1", **{field: value})
     text = str(info.value)
     assert field in text and fragment in text
+
+
+def test_choices_are_accepted_in_any_case_and_stored_canonical():
+    p = SubjectProfile(subject_id="S1", sex="F", controller={"mode": "AAN", "preset": "Safe"},
+                       exercise={"shape": "Min-Jerk", "hold_s": 1.0})
+    assert (p.sex, p.controller.mode, p.controller.preset, p.exercise.shape) == (
+        "female", "aan", "safe", "min-jerk")
+    assert SubjectProfile(subject_id="S1", sex=" Male ").sex == "male"
+    assert SubjectProfile(subject_id="S1", exercise={"shape": "My.CSV"}).exercise.shape == \
+        "My.CSV"  # a file name keeps its case
+    device = DeviceProfile(hebi={"family": "Knee", "name": "J1", "model": "x8-9"})
+    assert device.hebi.model == "X8-9"
 
 
 def test_with_limb_and_hte_keep_every_previous_calibration():

@@ -14,7 +14,7 @@ from typing import Annotated, Literal, get_args
 from pydantic import AfterValidator, AwareDatetime, Field, FiniteFloat, model_validator
 
 from kneeaan import __version__
-from kneeaan.config import FrozenModel
+from kneeaan.config import FrozenModel, any_case
 from kneeaan.control.modes import MODES, REQUIREMENTS, ModeName
 from kneeaan.errors import NotCalibratedError, check_option
 from kneeaan.exercise import ExercisePrescription
@@ -27,15 +27,18 @@ SCHEMA_VERSION = 1
 #: ``joint_travel_rad`` / ``joint_calibrated_at``; version 1 files load unchanged.
 DEVICE_SCHEMA_VERSION = 2
 
-Sex = Literal["female", "male", "other", "unspecified"]
-Mode = ModeName
-Preset = Literal["safe", "paper"]
-CalibrationKind = Literal["exo", "limb", "hte", "rom"]
-Source = Literal["identified", "ground-truth"]
+SEXES: tuple[str, ...] = ("female", "male", "other", "unspecified")
+PRESETS: tuple[str, ...] = ("safe", "paper")
+CALIBRATION_KINDS: tuple[str, ...] = ("exo", "limb", "hte", "rom")
 
-SEXES: tuple[str, ...] = get_args(Sex)
-PRESETS: tuple[str, ...] = get_args(Preset)
-CALIBRATION_KINDS: tuple[str, ...] = get_args(CalibrationKind)
+# Choices in a profile are a person's TOML: any case, as on the command line (``mode =
+# "AAN"``, ``sex = "F"``), stored in the canonical spelling.
+Sex = Annotated[Literal[SEXES], any_case(*SEXES, aliases={"f": "female", "m": "male"})]
+Mode = Annotated[ModeName, any_case(*get_args(ModeName))]
+Preset = Annotated[Literal[PRESETS], any_case(*PRESETS)]
+CalibrationKind = Literal[CALIBRATION_KINDS]
+Source = Literal["identified", "ground-truth"]
+HebiModel = Annotated[Literal[tuple(HEBI_MODELS)], any_case(*HEBI_MODELS)]
 
 #: Calibration steps each control mode needs before it may start (DESIGN §6): the law's
 #: requirements (``kneeaan.control.modes.REQUIREMENTS``) in terms of steps — the knee model
@@ -480,7 +483,7 @@ class HebiActuatorProfile(FrozenModel):
 
     family: str = Field(min_length=1)
     name: str = Field(min_length=1)
-    model: Literal[tuple(HEBI_MODELS)] = "X8-9"
+    model: HebiModel = "X8-9"
     command_lifetime_s: Annotated[FiniteFloat, Field(ge=0.004, le=MAX_COMMAND_LIFETIME_S)] = 0.05
     lookup_timeout_s: Annotated[FiniteFloat, Field(gt=0, le=60)] = 2.0
 

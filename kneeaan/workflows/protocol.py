@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import (
-    BeforeValidator,
     Field,
     TypeAdapter,
     ValidationError,
@@ -39,27 +38,16 @@ from pydantic import (
     model_validator,
 )
 
-from kneeaan.config import MAX_SESSION_S, FrozenModel, plain_message
+from kneeaan.config import MAX_SESSION_S, FrozenModel, any_case, plain_message
 from kneeaan.errors import ConfigError
 from kneeaan.exercise import ExercisePrescription
 from kneeaan.storage.paths import NAME_PATTERN, NAME_RULE
 
-
-def _any_case(*allowed: str):
-    """A validator mapping any case of ``allowed`` to its canonical spelling (AAN -> aan)."""
-    canonical = {value.lower(): value for value in allowed}
-
-    def canon(value):
-        return canonical.get(value.lower(), value) if isinstance(value, str) else value
-
-    return BeforeValidator(canon)
-
-
 Condition = Annotated[Literal["R", "EA", "ER", "FA", "FR"],
-                      _any_case("R", "EA", "ER", "FA", "FR")]
+                      any_case("R", "EA", "ER", "FA", "FR")]
 Mode = Annotated[Literal["aan", "passive", "assist", "safety", "pd"],
-                 _any_case("aan", "passive", "assist", "safety", "pd")]
-Preset = Annotated[Literal["safe", "paper"], _any_case("safe", "paper")]
+                 any_case("aan", "passive", "assist", "safety", "pd")]
+Preset = Annotated[Literal["safe", "paper"], any_case("safe", "paper")]
 Frequencies = Annotated[tuple[Annotated[float, Field(gt=0, le=5)], ...],
                         Field(min_length=1, description="reference frequencies, Hz")]
 Seconds = Annotated[float, Field(gt=0, le=MAX_SESSION_S, description="s")]
