@@ -37,6 +37,33 @@ MAX_REFERENCE_ACCELERATION_RAD_S2 = 10.0
 CSV_CLOSE_RAD = math.radians(0.5)
 
 
+def _degrees_text(value: float) -> str:
+    """An angle in degrees to 0.1°, without a trailing ``.0`` (15, 11.5)."""
+    return f"{value:.1f}".rstrip("0").rstrip(".")
+
+
+def exercise_label(shape: str, rom_deg: tuple[float, float], period_s: float,
+                   hold_s: float | None = None) -> str:
+    """The one wording of an exercise, everywhere it is shown (CLI messages, the report,
+    ``kneeaan progress``, ``kneeaan sessions``), e.g. ``sine 11.5°–68.8°, period 4 s`` or
+    ``min-jerk 15°–80°, period 6 s, hold 0.5 s``; also the key sessions are grouped by.
+
+    Parameters
+    ----------
+    shape : str
+        ``sine``, ``min-jerk`` or the CSV file's name.
+    rom_deg : (float, float)
+        Knee range (min, max), °.
+    period_s : float
+        Cycle period, s.
+    hold_s : float or None
+        Hold at each end (min-jerk), s; not shown when 0 or None.
+    """
+    hold = f", hold {hold_s:g} s" if hold_s else ""
+    return (f"{shape} {_degrees_text(rom_deg[0])}°–{_degrees_text(rom_deg[1])}°, "
+            f"period {period_s:.3g} s{hold}")
+
+
 class ExercisePrescription(FrozenModel):
     """What a therapist prescribes; unset fields come from the level below.
 
@@ -141,19 +168,22 @@ class Exercise:
         return self.duration_s / self.period_s
 
     def attrs(self) -> dict:
-        """The log's ``exercise`` attribute (degrees, as prescribed)."""
-        return {"shape": self.shape, "source": self.source,
+        """The log's ``exercise`` attribute (degrees, as prescribed; ``label`` its wording)."""
+        return {"label": self.label, "shape": self.shape, "source": self.source,
                 "rom_deg": [round(math.degrees(x), 6) for x in self.rom_rad],
                 "period_s": self.period_s, "hold_s": self.hold_s,
                 "repetitions": round(self.repetitions, 6), "duration_s": self.duration_s}
 
+    @property
+    def label(self) -> str:
+        """The exercise in the words of :func:`exercise_label` (a CSV by its file name)."""
+        shape = Path(self.source).name if self.shape == "csv" else self.shape
+        return exercise_label(shape, tuple(math.degrees(x) for x in self.rom_rad),
+                              self.period_s, self.hold_s)
+
     def describe(self) -> str:
-        """One line for an operator: shape, range in degrees, period, length."""
-        lo, hi = (math.degrees(x) for x in self.rom_rad)
-        shape = f"csv {self.source}" if self.shape == "csv" else self.shape
-        hold = f", hold {self.hold_s:g} s" if self.shape == "min-jerk" else ""
-        return (f"{shape}, knee {lo:.1f}°–{hi:.1f}°, period {self.period_s:g} s{hold}, "
-                f"{self.repetitions:g} repetitions ({self.duration_s:g} s)")
+        """One line for an operator: :attr:`label` and the length."""
+        return f"{self.label}, {self.repetitions:g} repetitions ({self.duration_s:g} s)"
 
 
 def load_cycle_csv(path: str | Path) -> TableReference:

@@ -74,6 +74,11 @@ def test_a_prescribed_min_jerk_session_stays_inside_its_rom(home):
     assert log.attrs["exercise_shape"] == "min-jerk" and exercise["shape"] == "min-jerk"
     assert exercise["rom_deg"] == pytest.approx([20.0, 60.0])
     assert exercise["repetitions"] == pytest.approx(2) and exercise["duration_s"] == 10
+    # one wording of the exercise: the log's, the report's (and progress', sessions')
+    from kneeaan.report.digest import exercise_of
+
+    assert exercise["label"] == "min-jerk 20°–60°, period 5 s, hold 0.5 s"
+    assert exercise_of(dict(log.attrs)).label == exercise["label"]
     plan = log.attrs["plan"]
     plan = json.loads(plan) if isinstance(plan, str) else plan
     assert plan["segments"][0]["reference"]["shape"] == "min-jerk"

@@ -236,3 +236,29 @@ def test_metric_phases_follow_the_sign_of_the_reference_velocity():
     assert not ext[hold].any() and not flex[hold].any()
     down = (t % PERIOD > MOVE + HOLD + 1e-3) & (t % PERIOD < 2 * MOVE + HOLD - 1e-3)
     assert flex[down].all() and not ext[down].any()
+
+
+def test_one_wording_of_an_exercise_in_messages_logs_and_reports(tmp_path):
+    """The resolved exercise (CLI messages, the log's ``exercise.label``) and the report's
+    reading of the log (report, progress, sessions) say the same words."""
+    from kneeaan.report.digest import exercise_of
+
+    t = np.linspace(0.0, 4.0, 81)
+    csv_file = _write_csv(tmp_path / "walk.csv", t, 40.0 - 25.0 * np.cos(2 * np.pi * t / 4))
+    cases = [
+        (ExercisePrescription(), "sine 11.5°–68.8°, period 4 s"),
+        (ExercisePrescription(shape="Min-Jerk", rom_deg=(15, 80), period_s=6, hold_s=0.5,
+                              repetitions=3), "min-jerk 15°–80°, period 6 s, hold 0.5 s"),
+        (ExercisePrescription(shape=str(csv_file)), "walk.csv 15°–65°, period 4 s"),
+    ]
+    for prescription, words in cases:
+        exercise = resolve_exercise(prescription)
+        assert exercise.label == words
+        assert exercise.describe() == (f"{words}, {exercise.repetitions:g} repetitions "
+                                       f"({exercise.duration_s:g} s)")
+        attrs = {"exercise": exercise.attrs()}
+        assert attrs["exercise"]["label"] == words == exercise_of(attrs).label
+    # a log from before prescriptions (its sine in the plan only) reads the same way
+    assert exercise_of({}).label == cases[0][1]
+    with pytest.raises(ConfigError, match=r"sine 11\.5°–68\.8°, period 1 s, 24 repetitions"):
+        check_exercise(resolve_exercise(ExercisePrescription(period_s=1.0)), _limits())

@@ -39,7 +39,7 @@ def test_list_gives_every_field_and_marks_the_crashed_log(lab):
     assert good["completed"] == (good["end_reason"] == "end of plan")
     assert good["status"] == ("completed" if good["completed"] else "ended early")
     assert rows[str(closed)]["status"] == "completed" and rows[str(closed)]["completed"]
-    assert good["exercise"] == "sine 11°–69°, 4 s"
+    assert good["exercise"] == "sine 11.5°–68.8°, period 4 s"
     assert good["duration_s"] > 0.5 and good["ticks"] > 250
     assert good["safety_events"] == 0 and good["date"].startswith("20")
     bad = rows[str(crashed)]

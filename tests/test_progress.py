@@ -49,8 +49,8 @@ def test_sessions_are_grouped_by_exercise_and_ordered_by_date(home):
         points.append(SessionPoint(str(path), True,
                                    digest_session(log.control, log.events, log.attrs)))
     groups = group_sessions(points)
-    assert [g.exercise for g in groups] == ["sine 11°–69°, 4 s",
-                                            "min-jerk 15°–80°, 6 s, hold 0.5 s"]
+    assert [g.exercise for g in groups] == ["sine 11.5°–68.8°, period 4 s",
+                                            "min-jerk 15°–80°, period 6 s, hold 0.5 s"]
     sine = groups[0]
     assert [p.digest.date[:10] for p in sine.points] == ["2026-03-02", "2026-03-09",
                                                          "2026-03-16", "2026-03-23"]
@@ -69,8 +69,8 @@ def test_progress_cli_writes_page_figures_and_json(home, tmp_path):
     assert done.code == 0, done.stderr
     assert_no_traceback(done)
     doc = json.loads(done.stdout)
-    assert [g["exercise"] for g in doc["groups"]] == ["sine 11°–69°, 4 s",
-                                                      "min-jerk 15°–80°, 6 s, hold 0.5 s"]
+    assert [g["exercise"] for g in doc["groups"]] == ["sine 11.5°–68.8°, period 4 s",
+                                                      "min-jerk 15°–80°, period 6 s, hold 0.5 s"]
     sine = doc["groups"][0]["sessions"]
     assert [len(s["faults"]) for s in sine] == [0, 0, 1, 0]
     assert all(s["repetitions"] == 3 and s["exercise"]["source"] == "reference" for s in sine)
@@ -96,7 +96,7 @@ def test_progress_default_out_and_plain_output(home):
     assert done.code == 0, done.stderr
     path = done.stdout.strip().removeprefix("progress: ")
     assert path.startswith(str(home / "subjects" / "P07" / "reports" / "progress-"))
-    assert "sine 11°–69°, 4 s: 4 sessions from 2026-03-02 to 2026-03-23" in done.stderr
+    assert "sine 11.5°–68.8°, period 4 s: 4 sessions from 2026-03-02 to 2026-03-23" in done.stderr
 
 
 def test_progress_bad_subjects_exit_2(home, tmp_path):

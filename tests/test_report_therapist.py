@@ -63,7 +63,7 @@ def test_exercise_from_the_log_attribute_else_the_fixed_sine():
     assert exercise_of({}).label == fixed.label  # no reference at all: the paper's sine
     given = exercise_of({"exercise": json.dumps({"shape": "min-jerk", "rom_deg": [15, 80],
                                                  "period_s": 6, "hold_s": 0.5})})
-    assert given.label == "min-jerk 15°–80°, 6 s, hold 0.5 s" and given.source == "log"
+    assert given.label == "min-jerk 15°–80°, period 6 s, hold 0.5 s" and given.source == "log"
     csv = exercise_of({"exercise": {"shape": "/data/knee/slow.csv", "theta_min_rad": 0.3,
                                     "theta_max_rad": 1.0, "period_s": 8.0}})
     assert csv.shape == "slow.csv" and csv.rom_deg == pytest.approx((17.19, 57.30), abs=0.01)

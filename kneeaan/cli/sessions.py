@@ -31,6 +31,7 @@ def list_logs(
         return
     table = Table("date (UTC)", "subject", "mode", "cond.", "exercise", "preset",
                   "duration s", "status", "safety events", "path")
+    table.columns[-1].no_wrap = True  # a path is copied from here: never broken
     for e in entries:
         style = _STATUS_STYLE.get(e.status, "")
         status = f"[{style}]{e.status}[/{style}]" if style else e.status

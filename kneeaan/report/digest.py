@@ -27,6 +27,7 @@ from datetime import datetime
 import numpy as np
 from scipy.signal import savgol_filter
 
+from kneeaan.exercise import exercise_label
 from kneeaan.model import KneeParams, torque_for_motion
 from kneeaan.report.cycles import complete_cycles
 from kneeaan.report.events import split_events, steady_mask, trial_mask
@@ -119,10 +120,9 @@ class Exercise:
 
     @property
     def label(self) -> str:
-        """E.g. ``sine 11°–69°, 4 s``: also the key sessions are grouped by."""
-        hold = f", hold {self.hold_s:g} s" if self.hold_s else ""
-        return (f"{self.shape} {self.rom_deg[0]:.0f}°–{self.rom_deg[1]:.0f}°, "
-                f"{self.period_s:.3g} s{hold}")
+        """E.g. ``sine 11.5°–68.8°, period 4 s`` (:func:`kneeaan.exercise.exercise_label`,
+        the wording of the CLI too): also the key sessions are grouped by."""
+        return exercise_label(self.shape, self.rom_deg, self.period_s, self.hold_s)
 
 
 def _as_dict(value) -> dict | None:
@@ -180,6 +180,8 @@ def exercise_of(attrs: dict) -> Exercise:
         period = _number(node.get("period_s"))
         if rom is not None and period:
             shape = str(node.get("shape") or "sine")
+            if shape == "csv" and node.get("source"):
+                shape = str(node["source"])  # a CSV cycle: named by its file
             if shape.lower().endswith(".csv"):
                 shape = shape.replace("\\", "/").rsplit("/", 1)[-1]
             return Exercise(shape, rom, period, _number(node.get("hold_s")), "log")
