@@ -1,6 +1,7 @@
 """The shared-memory SPSC ring: order, wrap-around, drops, and a real second process."""
 
 import multiprocessing
+import re
 
 import numpy as np
 import pytest
@@ -95,3 +96,44 @@ def test_shared_record_is_seen_by_an_attached_view():
         other.close()
         block.close()
         block.unlink()
+
+
+def _dead_pids(n: int) -> list[int]:
+    from kneeaan.control.ring import pid_exists
+
+    pids, pid = [], 4_000_000
+    while len(pids) < n:
+        pid -= 1
+        if not pid_exists(pid):
+            pids.append(pid)
+    return pids
+
+
+def test_stale_blocks_are_removed_and_reported_by_pid_in_one_short_message(tmp_path):
+    """Many killed sessions' blocks: all removed, the live session's kept, and the
+    ``stale-shm`` event says how many of how many sessions, whole, within 512 bytes."""
+    import os
+
+    from kneeaan.control.ring import clear_stale_blocks
+    from kneeaan.workflows.session import STALE_PIDS_LISTED, stale_shm_message
+
+    dead = _dead_pids(30)
+    for pid in dead:
+        for k in range(4):
+            (tmp_path / f"kneeaan_{pid}_{k:012x}").touch()
+    alive = [tmp_path / f"kneeaan_{os.getpid()}_{k:012x}" for k in range(4)]
+    for path in alive:
+        path.touch()
+    (tmp_path / "other_block").touch()
+    removed = clear_stale_blocks(tmp_path)
+    assert len(removed) == 120
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [p.name for p in alive] + ["other_block"])
+    message = stale_shm_message(removed)
+    assert message.startswith("removed 120 shared-memory blocks of 30 dead sessions: PID ")
+    listed = [int(pid) for pid in re.findall(r"PID (\d+) \(4 blocks\)", message)]
+    assert len(listed) == STALE_PIDS_LISTED and set(listed) <= set(dead)
+    assert message.endswith(f"and {30 - STALE_PIDS_LISTED} more sessions")
+    assert len(message.encode()) <= 512
+    one = stale_shm_message([f"kneeaan_{dead[0]}_00000000000a"])
+    assert one == f"removed 1 shared-memory block of 1 dead session: PID {dead[0]} (1 block)"

@@ -223,6 +223,12 @@ def pid_exists(pid: int) -> bool:
     return True
 
 
+def block_pid(name: str) -> int | None:
+    """The PID of the session that created the block ``name`` (None: not a kneeaan block)."""
+    match = _NAME.match(name)
+    return None if match is None else int(match.group(1))
+
+
 def clear_stale_blocks(shm_dir: Path = _SHM_DIR) -> list[str]:
     """Unlink the shared-memory blocks of sessions whose creating process is dead.
 
@@ -240,8 +246,8 @@ def clear_stale_blocks(shm_dir: Path = _SHM_DIR) -> list[str]:
     except OSError:
         return removed
     for path in entries:
-        match = _NAME.match(path.name)
-        if match is None or pid_exists(int(match.group(1))):
+        pid = block_pid(path.name)
+        if pid is None or pid_exists(pid):
             continue
         try:
             path.unlink()

@@ -57,6 +57,30 @@ FLUSH_EVERY_S = 0.25  # well inside the 0.5 s the log format promises
 UPDATE_EVERY_S = 0.1  # live view refresh
 
 
+#: Dead sessions named by PID in a ``stale-shm`` event; the rest are counted.
+STALE_PIDS_LISTED = 12
+
+
+def stale_shm_message(names: list[str]) -> str:
+    """The ``stale-shm`` event: how many shared-memory blocks of how many dead sessions were
+    removed, by session PID, e.g. ``removed 8 shared-memory blocks of 2 dead sessions: PID
+    4121 (4 blocks), PID 977 (4 blocks)``. At most :data:`STALE_PIDS_LISTED` PIDs are
+    named (then ``and N more sessions``), so the message stays whole within an event's
+    512 bytes however many sessions were killed."""
+    from collections import Counter
+
+    from kneeaan.control.ring import block_pid
+
+    per_pid = Counter(block_pid(name) for name in names)
+    sessions = "session" if len(per_pid) == 1 else "sessions"
+    listed = [f"PID {pid} ({n} block{'s' if n != 1 else ''})"
+              for pid, n in list(per_pid.items())[:STALE_PIDS_LISTED]]
+    rest = len(per_pid) - len(listed)
+    tail = f" and {rest} more session{'s' if rest != 1 else ''}" if rest else ""
+    return (f"removed {len(names)} shared-memory block{'s' if len(names) != 1 else ''} of "
+            f"{len(per_pid)} dead {sessions}: {', '.join(listed)}{tail}")
+
+
 @dataclass(frozen=True)
 class LiveSnapshot:
     """What the live view shows, about 10 times a second.
@@ -282,8 +306,8 @@ def run_session(
                     if with_sim and sim_attrs:
                         writer.set_sim_attrs(sim_attrs)
                     if controller.channel.stale_removed:
-                        sink.event(0.0, "stale-shm", "removed the shared memory of dead "
-                                   f"sessions: {', '.join(controller.channel.stale_removed)}")
+                        sink.event(0.0, "stale-shm",
+                                   stale_shm_message(controller.channel.stale_removed))
                     controller.go()
                     started = True
                     rows, lost, failure = _supervise(controller, sink, plan, attrs, events,

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -128,9 +129,10 @@ def test_next_session_clears_the_shared_memory_of_a_killed_session(home):
     assert _blocks_of(proc.pid) == []
     log = read_log(session_logs(home)[-1])
     removed = " ".join(_events(log, "stale-shm"))
-    # logged (the message lists every block removed, possibly other dead sessions' too, and
-    # an event message is at most 512 bytes, so the names may be cut off)
-    assert removed.startswith("removed the shared memory of dead sessions"), removed
+    # logged, by PID: the killed session's four blocks (other dead sessions' may be listed
+    # too; past the first dozen they are only counted, so the message is never cut off)
+    assert re.match(r"removed \d+ shared-memory blocks of \d+ dead sessions?: PID", removed)
+    assert f"PID {proc.pid} (4 blocks)" in removed or "more session" in removed, removed
 
 
 @pytest.mark.parametrize(("faults", "expected"), [
