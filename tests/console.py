@@ -48,6 +48,18 @@ def run_kneeaan(home, *args, timeout: float = 300.0, stdin: str | None = None,
     return Completed(done.returncode, done.stdout, done.stderr)
 
 
+def run_protocol_text(home, folder, text: str, *args, timeout: float = 300.0,
+                      env: dict[str, str] | None = None) -> Completed:
+    """``kneeaan run`` of the protocol ``text`` (written to ``folder``) for subject S1, made
+    from the virtual subject paper-S1 first; further ``args`` after ``--subject S1``."""
+    made = run_kneeaan(home, "subject", "new", "S1", "--from-virtual", "paper-S1")
+    assert made.code == 0, made.stderr
+    protocol = Path(folder) / "protocol.toml"
+    protocol.write_text(text)
+    return run_kneeaan(home, "run", protocol, "--subject", "S1", *args, timeout=timeout,
+                       env=env)
+
+
 def start_kneeaan(home, *args, env: dict[str, str] | None = None) -> subprocess.Popen:
     """Start ``kneeaan --home HOME ARGS`` in its own process group (for signal tests)."""
     return subprocess.Popen(kneeaan_command(home, *args), stdout=subprocess.PIPE,

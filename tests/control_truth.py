@@ -31,6 +31,28 @@ def truth_hte() -> HteModel:
     return HteModel(b0=SUBJECT.hte.b0, a1=SUBJECT.hte.a1, a2=SUBJECT.hte.a2, lead_s=lead)
 
 
+#: The paper's HTE fit RMSE, N·m (a calibration's is held within a factor two of it).
+PAPER_HTE_RMSE_NM = 2.82
+
+
+def assert_hte_calibration_recovers_truth(values: dict, fit: dict,
+                                          conditions=("R", "EA", "ER", "FA", "FR")) -> None:
+    """An HTE calibration of paper-S1 (``calibrate hte --json``'s ``values`` and ``fit``)
+    against its truth: the signs of a1/a2, the lead its EMG has once enveloped, the RMSE
+    near the paper's, every condition fitted and tracked (paper: RMS error < 0.0835 rad)."""
+    assert values["a1"] > 0 and values["a2"] < 0
+    # the EMG leads the torque by the electromechanical delay; the causal envelope lags
+    delay = causal_delay(EnvelopeSettings(lowpass_hz=fit["envelope_lowpass_hz"]),
+                         SIM.timing.emg_rate_hz)
+    expected_lead = SUBJECT.muscles.electromechanical_delay_s - delay.total_s
+    assert abs(values["lead_s"] - expected_lead) <= 0.02, (values["lead_s"], expected_lead)
+    assert PAPER_HTE_RMSE_NM / 2 <= fit["rmse_nm"] <= 2 * PAPER_HTE_RMSE_NM, fit["rmse_nm"]
+    assert abs(fit["accuracy"] - (1 - fit["nrmse"])) < 1e-12
+    assert fit["cv_rmse_nm"] >= fit["rmse_nm"]
+    assert set(fit["conditions"]) == set(conditions)
+    assert all(c["tracking_rms_rad"] < 0.0835 for c in fit["conditions"].values())
+
+
 def truth_config(preset: str = "safe", mode: str = "aan", **fields) -> LawConfig:
     """A law configuration for paper-S1 calibrated with its ground truth.
 

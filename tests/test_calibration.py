@@ -14,10 +14,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from control_truth import assert_hte_calibration_recovers_truth
 
 from kneeaan.control.law import law_config_from_profiles
 from kneeaan.control.plan import Segment, SessionPlan
-from kneeaan.emg import EnvelopeSettings, causal_delay
 from kneeaan.errors import DataError, NotCalibratedError
 from kneeaan.hardware.sim import PAPER_EXO, load_virtual_subject
 from kneeaan.storage import ProfileStore, SubjectProfile
@@ -37,7 +37,6 @@ SUBJECT = "S1"
 VIRTUAL = load_virtual_subject("paper-S1")
 TRIAL_S = 5.0  # shortened identification trials (default 20 s)
 REPETITIONS = 3  # shortened HTE trials (default 6 cycles per condition)
-PAPER_HTE_RMSE_NM = 2.82
 
 
 def kneeaan(home: Path, *args: str) -> subprocess.CompletedProcess:
@@ -96,19 +95,8 @@ def test_limb_recovered_by_superposition(live):
 def test_hte_coefficients_signs_lead_and_rmse(live):
     _, out, _ = live
     hte = out["steps"]["hte"]
-    values, fit = hte["values"], hte["fit"]
-    assert values["a1"] > 0 and values["a2"] < 0
-    # the EMG leads the torque by the electromechanical delay; the causal envelope lags
-    delay = causal_delay(EnvelopeSettings(lowpass_hz=fit["envelope_lowpass_hz"]), 2048.0)
-    expected_lead = VIRTUAL.muscles.electromechanical_delay_s - delay.total_s
-    assert values["lead_s"] == pytest.approx(expected_lead, abs=0.02)
-    assert PAPER_HTE_RMSE_NM / 2 <= fit["rmse_nm"] <= 2 * PAPER_HTE_RMSE_NM
-    assert fit["accuracy"] == pytest.approx(1 - fit["nrmse"])
-    assert fit["cv_rmse_nm"] >= fit["rmse_nm"]
-    assert set(fit["conditions"]) == {"R", "EA", "ER", "FA", "FR"}
-    # the MPC with a high tracking weight kept every condition on the reference (paper:
-    # all RMS tracking errors below 0.0835 rad)
-    assert all(c["tracking_rms_rad"] < 0.0835 for c in fit["conditions"].values())
+    # the MPC with a high tracking weight kept every condition on the reference
+    assert_hte_calibration_recovers_truth(hte["values"], hte["fit"])
 
 
 def test_profiles_keep_the_replaced_calibrations(live):

@@ -3,7 +3,7 @@
 import re
 
 import casadi as ca
-from console import assert_one_line_error, run_kneeaan
+from console import assert_one_line_error, run_kneeaan, run_protocol_text
 
 from kneeaan.compiled import codegen
 
@@ -46,19 +46,16 @@ def test_run_announces_a_cold_mpc_build_once_and_a_cached_one_never(tmp_path):
     (progress lines: stderr is not a terminal); the next run, cached, does not."""
     home = tmp_path / "home"
     env = {"KNEEAAN_CACHE_DIR": str(tmp_path / "cache")}  # cold: nothing compiled yet
-    done = run_kneeaan(home, "subject", "new", "S1", "--from-virtual", "paper-S1")
-    assert done.code == 0, done.stderr
-    protocol = tmp_path / "one.toml"
-    protocol.write_text(SESSION_PROTOCOL)
-    args = ("run", protocol, "--subject", "S1", "--yes", "--no-report")
-    cold = run_kneeaan(home, *args, env=env, timeout=900)
+    cold = run_protocol_text(home, tmp_path, SESSION_PROTOCOL, "--yes", "--no-report",
+                             env=env, timeout=900)
     assert cold.code == 0, cold.stderr
     notices = [line.strip() for line in cold.stderr.splitlines() if "compiling" in line]
     assert len(notices) == 1, cold.stderr
     assert re.fullmatch(r"compiling the MPC \(once, ≈ \d+ s\)", notices[0])
     err = cold.stderr
     assert err.index("▶ step 1/1") < err.index(notices[0]) < err.index("✓ step 1")
-    warm = run_kneeaan(home, *args, env=env)
+    warm = run_kneeaan(home, "run", tmp_path / "protocol.toml", "--subject", "S1", "--yes",
+                       "--no-report", env=env)
     assert warm.code == 0, warm.stderr
     assert "compiling" not in warm.stderr
 

@@ -15,18 +15,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from console import assert_no_traceback, run_kneeaan
+from console import assert_no_traceback, run_kneeaan, run_protocol_text
+from control_truth import assert_hte_calibration_recovers_truth
 
 from kneeaan.control.plan import parse_segment_message
-from kneeaan.emg import EnvelopeSettings, causal_delay
-from kneeaan.hardware.sim import load_virtual_subject
 from kneeaan.report.digest import CONDITION_INSTRUCTIONS
 from kneeaan.storage import ProfileStore, read_session_log
 
 pytestmark = pytest.mark.slow
 
-VIRTUAL = load_virtual_subject("paper-S1")
-PAPER_HTE_RMSE_NM = 2.82
 CONDITIONS = ("R", "EA", "ER", "FA", "FR")
 PAUSE_S = 3.0
 PROTOCOL = f"""
@@ -50,12 +47,7 @@ NEXT = {
 def paused(tmp_path_factory):
     root = tmp_path_factory.mktemp("paused")
     home = root / "home"
-    done = run_kneeaan(home, "subject", "new", "S1", "--from-virtual", "paper-S1")
-    assert done.code == 0, done.stderr
-    protocol = root / "hte.toml"
-    protocol.write_text(PROTOCOL)
-    done = run_kneeaan(home, "run", protocol, "--subject", "S1", "--yes", "--no-report",
-                       timeout=900)
+    done = run_protocol_text(home, root, PROTOCOL, "--yes", "--no-report", timeout=900)
     assert done.code == 0, done.stderr
     assert_no_traceback(done)
     manifest = json.loads(Path(done.stdout.strip().splitlines()[-1]).read_text())
@@ -108,15 +100,8 @@ def test_the_log_holds_the_pauses_and_each_condition_starts_at_phase_0(paused):
 
 def test_the_fit_recovers_the_virtual_subjects_hte(paused):
     home, _, _, result = paused
-    values, fit = result["values"], result["fit"]
-    assert values["a1"] > 0 and values["a2"] < 0
-    delay = causal_delay(EnvelopeSettings(lowpass_hz=fit["envelope_lowpass_hz"]), 2048.0)
-    expected_lead = VIRTUAL.muscles.electromechanical_delay_s - delay.total_s
-    assert values["lead_s"] == pytest.approx(expected_lead, abs=0.02)
-    assert PAPER_HTE_RMSE_NM / 2 <= fit["rmse_nm"] <= 2 * PAPER_HTE_RMSE_NM
-    assert set(fit["conditions"]) == set(CONDITIONS)
-    assert all(c["tracking_rms_rad"] < 0.0835 for c in fit["conditions"].values())
-    assert ProfileStore(home).load_subject("S1").hte.a1 == values["a1"]
+    assert_hte_calibration_recovers_truth(result["values"], result["fit"])
+    assert ProfileStore(home).load_subject("S1").hte.a1 == result["values"]["a1"]
 
 
 def _without_pauses(src: Path, dst: Path) -> Path:

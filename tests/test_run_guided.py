@@ -4,7 +4,7 @@ each HTE condition announced as its trial starts, and progress lines in unattend
 import io
 
 import numpy as np
-from console import assert_no_traceback, run_kneeaan
+from console import assert_no_traceback, run_kneeaan, run_protocol_text
 from rich.console import Console
 
 from kneeaan.cli.live import LiveView, ProgressLines
@@ -76,6 +76,35 @@ def test_live_view_shows_the_current_condition_and_its_time_left():
     assert "40.1 °" in text  # θ in degrees (0.7 rad)
 
 
+def _pause(t, condition, duration=5.0):
+    from kneeaan.control.plan import pause_before
+
+    seg = pause_before(Segment(label=f"hte-{condition}", duration_s=28.0,
+                               condition=condition), duration)
+    return (t, "trial-start", segment_message(seg))
+
+
+def test_a_pause_announces_the_next_condition_with_a_countdown():
+    buffer = io.StringIO()
+    announced = []
+    console = Console(file=buffer, width=100, force_terminal=False)
+    with LiveView(console, "step 1/1 · hte", on_trial=announced.append) as view:
+        view.update(_snap(27.0, [_start(0.0, "R")]))
+        view.update(_snap(29.2, [_start(0.0, "R"), _pause(28.0, "EA")]))
+    text = buffer.getvalue()
+    assert "Next: Extension assist — push up with the robot, in 4 s" in text
+    assert "pause before trial 2" in text
+    assert [(t.is_pause, t.number) for t in announced] == [(False, 1), (True, 2)]
+    # unpaced, a pause may start and end between two snapshots: both are announced
+    lines, clock = [], _Clock()
+    progress = ProgressLines(lines.append, every_s=10.0, clock=clock)
+    progress.update(_snap(1.0, [_start(0.0, "R")]))
+    progress.update(_snap(34.0, [_start(0.0, "R"), _pause(28.0, "EA"), _start(33.0, "EA")]))
+    assert lines == [f"  trial 1: {CONDITION_INSTRUCTIONS['R']}",
+                     "  Next: Extension assist — push up with the robot, in 5 s",
+                     f"  trial 2: {CONDITION_INSTRUCTIONS['EA']}"]
+
+
 def test_console_operator_counts_down_and_reports_each_step(monkeypatch):
     from kneeaan.cli import run as run_cli_module
     from kneeaan.workflows.protocol import SessionStep
@@ -117,13 +146,8 @@ instruction = "Help the robot lift your leg."
 
 
 def test_unattended_run_prints_panels_countdown_announcements_and_progress(tmp_path):
-    home = tmp_path / "home"
-    done = run_kneeaan(home, "subject", "new", "S1", "--from-virtual", "paper-S1")
-    assert done.code == 0, done.stderr
-    protocol = tmp_path / "guided.toml"
-    protocol.write_text(PROTOCOL)
-    done = run_kneeaan(home, "run", protocol, "--subject", "S1", "--yes", "--countdown",
-                       "0.5", "--no-report")
+    done = run_protocol_text(tmp_path / "home", tmp_path, PROTOCOL, "--yes", "--countdown",
+                             "0.5", "--no-report")
     assert done.code == 0, done.stderr
     assert_no_traceback(done)
     err = done.stderr
