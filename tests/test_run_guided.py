@@ -62,14 +62,20 @@ def test_a_one_trial_session_is_not_announced():
     assert lines and not any("trial" in line for line in lines)
 
 
-def test_live_view_shows_the_current_condition_and_its_time_left():
+def _live_view(*snapshots):
+    """What a live view printed for ``snapshots``, and the trials it announced."""
     buffer = io.StringIO()
     announced = []
     console = Console(file=buffer, width=100, force_terminal=False)
     with LiveView(console, "step 3/4 · hte", on_trial=announced.append) as view:
-        view.update(_snap(1.0, [_start(0.0, "R")]))
-        view.update(_snap(31.0, [_start(0.0, "R"), _start(28.0, "EA")]))
-    text = buffer.getvalue()
+        for snap in snapshots:
+            view.update(snap)
+    return buffer.getvalue(), announced
+
+
+def test_live_view_shows_the_current_condition_and_its_time_left():
+    text, announced = _live_view(_snap(1.0, [_start(0.0, "R")]),
+                                 _snap(31.0, [_start(0.0, "R"), _start(28.0, "EA")]))
     assert "Extension assist: push up with the robot" in text
     assert "25 s left in this trial" in text
     assert [t.condition for t in announced] == ["R", "EA"]
@@ -85,13 +91,8 @@ def _pause(t, condition, duration=5.0):
 
 
 def test_a_pause_announces_the_next_condition_with_a_countdown():
-    buffer = io.StringIO()
-    announced = []
-    console = Console(file=buffer, width=100, force_terminal=False)
-    with LiveView(console, "step 1/1 · hte", on_trial=announced.append) as view:
-        view.update(_snap(27.0, [_start(0.0, "R")]))
-        view.update(_snap(29.2, [_start(0.0, "R"), _pause(28.0, "EA")]))
-    text = buffer.getvalue()
+    text, announced = _live_view(_snap(27.0, [_start(0.0, "R")]),
+                                 _snap(29.2, [_start(0.0, "R"), _pause(28.0, "EA")]))
     assert "Next: Extension assist — push up with the robot, in 4 s" in text
     assert "pause before trial 2" in text
     assert [(t.is_pause, t.number) for t in announced] == [(False, 1), (True, 2)]
