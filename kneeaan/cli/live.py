@@ -96,6 +96,7 @@ class Trial:
 
     @property
     def is_pause(self) -> bool:
+        """True for a pause between trials (its event names the next condition)."""
         return self.next_condition is not None
 
     def announcement(self, elapsed_s: float) -> str:
