@@ -148,3 +148,17 @@ def test_from_log_with_and_without_pauses_gives_the_same_fit(paused, tmp_path):
     without = run_kneeaan(home, *args, "--from-log", old)
     assert without.code == 0, without.stderr
     assert _numbers(json.loads(without.stdout)) == _numbers(again)
+
+
+def test_a_bad_pause_is_a_one_line_error(tmp_path):
+    from console import assert_one_line_error
+
+    home = tmp_path / "home"
+    assert run_kneeaan(home, "subject", "new", "S1", "--from-virtual", "paper-S1").code == 0
+    done = run_kneeaan(home, "calibrate", "hte", "--subject", "S1", "--pause", "-1")
+    assert_one_line_error(done, mentions="--pause")
+    protocol = tmp_path / "bad.toml"
+    protocol.write_text(PROTOCOL.replace(f"pause_s = {PAUSE_S:g}", "pause_s = 90"))
+    done = run_kneeaan(home, "run", protocol, "--subject", "S1", "--yes")
+    assert_one_line_error(done, mentions="pause_s")
+    assert not list(home.rglob("*.h5"))  # nothing ran
