@@ -152,7 +152,7 @@ def _what_happens(step) -> str:
         return f"Identification with {who}: the knee follows a sine at {freqs} Hz."
     if kind == "hte-calibration":
         pause_s = step.resolved_pause_s
-        pause = (f"a {pause_s:g} s pause before each announces it" if pause_s
+        pause = (f"a {pause_s:g} s pause before each but the first announces it" if pause_s
                  else "each announced as it starts")
         lines = [f"HTE calibration: {len(step.conditions)} conditions of {step.repetitions} "
                  f"repetitions, {pause} (its first cycle is for getting ready and is not "
