@@ -27,6 +27,7 @@ from datetime import datetime
 import numpy as np
 from scipy.signal import savgol_filter
 
+from kneeaan.exercise import exercise_label
 from kneeaan.model import KneeParams, torque_for_motion
 from kneeaan.report.cycles import complete_cycles
 from kneeaan.report.events import split_events, steady_mask, trial_mask
@@ -41,15 +42,32 @@ MODE_NAMES = {
     "pd": "PD position control",
     "none": "no controller (free swing)",
 }
-#: What the subject is asked to do in each involvement condition (shown by the live view,
-#: ``kneeaan run`` and the report).
-CONDITION_INSTRUCTIONS = {
-    "R": "Relax: let the robot move your leg",
-    "EA": "Extension assist: push up with the robot",
-    "ER": "Extension resist: push down against the robot as it lifts",
-    "FA": "Flexion assist: pull down with the robot",
-    "FR": "Flexion resist: push up against the robot as it lowers",
+#: The involvement conditions by name, and what the subject is asked to do in each.
+CONDITION_NAMES = {
+    "R": "Relax", "EA": "Extension assist", "ER": "Extension resist",
+    "FA": "Flexion assist", "FR": "Flexion resist",
 }
+CONDITION_ACTIONS = {
+    "R": "let the robot move your leg",
+    "EA": "push up with the robot",
+    "ER": "push down against the robot as it lifts",
+    "FA": "pull down with the robot",
+    "FR": "push up against the robot as it lowers",
+}
+#: The instruction of each condition, ``Name: action`` (shown by the live view, ``kneeaan
+#: run`` and the report).
+CONDITION_INSTRUCTIONS = {c: f"{CONDITION_NAMES[c]}: {CONDITION_ACTIONS[c]}"
+                          for c in CONDITION_NAMES}
+
+
+def next_condition_announcement(condition: str, in_s: float) -> str:
+    """What a pause before a condition announces, e.g. ``Next: Extension assist — push up
+    with the robot, in 3 s`` (``in_s`` rounded up to whole seconds)."""
+    if condition in CONDITION_NAMES:
+        what = f"{CONDITION_NAMES[condition]} — {CONDITION_ACTIONS[condition]}"
+    else:
+        what = condition
+    return f"Next: {what}, in {max(math.ceil(in_s - 1e-9), 0):d} s"
 
 #: Modes whose log holds the FLA's μA and μS.
 FLA_MODES = ("aan", "passive", "assist", "safety")
@@ -102,10 +120,9 @@ class Exercise:
 
     @property
     def label(self) -> str:
-        """E.g. ``sine 11°–69°, 4 s``: also the key sessions are grouped by."""
-        hold = f", hold {self.hold_s:g} s" if self.hold_s else ""
-        return (f"{self.shape} {self.rom_deg[0]:.0f}°–{self.rom_deg[1]:.0f}°, "
-                f"{self.period_s:.3g} s{hold}")
+        """E.g. ``sine 11.5°–68.8°, period 4 s`` (:func:`kneeaan.exercise.exercise_label`,
+        the wording of the CLI too): also the key sessions are grouped by."""
+        return exercise_label(self.shape, self.rom_deg, self.period_s, self.hold_s)
 
 
 def _as_dict(value) -> dict | None:
@@ -163,6 +180,8 @@ def exercise_of(attrs: dict) -> Exercise:
         period = _number(node.get("period_s"))
         if rom is not None and period:
             shape = str(node.get("shape") or "sine")
+            if shape == "csv" and node.get("source"):
+                shape = str(node["source"])  # a CSV cycle: named by its file
             if shape.lower().endswith(".csv"):
                 shape = shape.replace("\\", "/").rsplit("/", 1)[-1]
             return Exercise(shape, rom, period, _number(node.get("hold_s")), "log")
