@@ -29,11 +29,12 @@ def study(
                              help="Seed of the draws and of the simulator (>= 0)."),
     sweep: str = typer.Option(None, "--sweep", metavar="NAME=V1,V2,...",
                               help="Run the sessions per value of one controller parameter "
-                              "(p_a, p_s, r_th), e.g. p_a=0.2,0.5,0.8."),
+                              "(p_a, p_s, r_th), e.g. p_a=0,0.25,0.5,0.75,1, and report "
+                              "whether it is a monotonic dial."),
     out: str = typer.Option(None, "--out", help="Report directory (default "
                             "<home>/studies/<stamp>-<protocol>/)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object (report "
-                                  "paths, cohort numbers, claims)."),
+                                  "paths, cohort numbers, claims, the dial's numbers)."),
     resume: str = typer.Option(None, "--resume", metavar="DIR",
                                help="Finish the study in DIR (its output folder) that was "
                                "stopped: its own settings, the finished tasks reused."),
@@ -117,13 +118,19 @@ def study(
     payload = {"html_path": str(report.html_path), "json_path": str(report.json_path),
                "png_paths": [str(p) for p in report.png_paths],
                "wall_s": result["wall_s"], "sim_s": report.numbers["sim_s"],
-               "claims": report.numbers["claims"], "cohort": report.numbers["cohort"]}
+               "claims": report.numbers["claims"], "cohort": report.numbers["cohort"],
+               "dial": report.numbers["dial"]}
     if json_out:
         emit_json(payload)
         return
     for p, claims in report.numbers["claims"].items():
-        held = sum(c["holds"] for c in claims)
-        stderr_console.print(f"{p} preset: {held}/{len(claims)} of the paper's claims hold")
+        held = sum(c["holds"] is True for c in claims)
+        judged = sum(c["holds"] is not None for c in claims)
+        unjudged = f" ({len(claims) - judged} not judged)" if judged < len(claims) else ""
+        stderr_console.print(f"{p} preset: {held}/{judged} of the paper's claims "
+                             f"hold{unjudged}")
+    if report.numbers["dial"] is not None:
+        stderr_console.print(report.numbers["dial"]["sentence"], markup=False)
     stderr_console.print(f"{report.numbers['sim_s']:.0f} s simulated in "
                          f"{result['wall_s']:.1f} s")
     print(report.html_path)
@@ -134,5 +141,6 @@ def register(app: typer.Typer) -> None:
     app.command("study", epilog=examples(
         "kneeaan study",
         "kneeaan study protocols/paper-study.toml --preset paper --workers 2 --json",
-        "kneeaan study --draw 6 --sweep p_a=0.2,0.5,0.8 --out studies/pa-sweep",
+        "kneeaan study protocols/dial-assist.toml --sweep p_a=0,0.25,0.5,0.75,1",
+        "kneeaan study protocols/dial-resist.toml --draw 3 --sweep p_s=0,0.5,1",
     ))(study)

@@ -22,9 +22,16 @@ import numpy as np  # noqa: E402
 
 from kneeaan.config import CONDITIONS  # noqa: E402
 from kneeaan.report import html, paper  # noqa: E402
-from kneeaan.workflows.study import ACTIVE_PHASE, PHASES, cohort_metrics, metric  # noqa: E402
+from kneeaan.report.sweep import dial_sentence, monotonicity  # noqa: E402
+from kneeaan.workflows.study import (  # noqa: E402
+    ACTIVE_PHASE,
+    PHASES,
+    cohort_metrics,
+    dial_numbers,
+    metric,
+)
 
-__all__ = ["StudyReport", "qualitative_claims", "build_study_report"]
+__all__ = ["StudyReport", "qualitative_claims", "dial_verdicts", "build_study_report"]
 
 CELLS = tuple((c, p) for c in CONDITIONS for p in PHASES)
 _COLOURS = {"paper (published)": "#444444", "paper": "#1f77b4", "safe": "#2ca02c"}
@@ -64,7 +71,8 @@ def qualitative_claims(cohort: dict, preset: str = "paper", value=None) -> list[
     Returns
     -------
     list of dict
-        ``claim``, ``holds`` (bool) and ``detail`` (the numbers compared).
+        ``claim``, ``holds`` (bool; None when a number it compares is missing, e.g. the
+        protocol has no R session) and ``detail`` (the numbers compared).
     """
     def m(cond, phase, name):
         return metric(cohort, preset, cond, phase, name, value)
@@ -107,6 +115,9 @@ def qualitative_claims(cohort: dict, preset: str = "paper", value=None) -> list[
         claims.append({"claim": f"RMS {name[4:].replace('_', '').replace('mua', 'μA')} peaks "
                                 f"in {' and '.join(sorted(expected))}".replace("mus", "μS"),
                        "holds": top == expected, "detail": values})
+    for claim in claims:  # a protocol without a condition's session cannot judge it
+        if not all(math.isfinite(v) for v in claim["detail"].values()):
+            claim["holds"] = None
     return claims
 
 
@@ -158,26 +169,114 @@ def _calibration_figure(cohort: dict):
     return fig
 
 
-def _sweep_figure(cohort: dict, sweep: dict, presets: list[str]):
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    markers = {"EA": "o", "FA": "s"}
-    for preset in presets:
-        for cond in ("EA", "FA"):
-            phase = ACTIVE_PHASE[cond]
-            xs, ys = [], []
-            for v in sweep["values"]:
-                xs.append(_abs(metric(cohort, preset, cond, phase, "median_error_rad", v)))
-                ys.append(metric(cohort, preset, cond, phase, "r_h", v))
-            ax.plot(xs, ys, marker=markers[cond], color=_COLOURS.get(preset),
-                    label=f"{preset} preset, {cond}-{phase}")
-            for v, xv, yv in zip(sweep["values"], xs, ys, strict=True):
-                ax.annotate(f"{sweep['parameter']}={v:g}", (xv, yv), fontsize=7,
-                            xytext=(3, 3), textcoords="offset points")
-    ax.set_xlabel("compliance: |median tracking error| in the assisted phase (rad)")
-    ax.set_ylabel("human effort: R_h in the assisted phase")
-    ax.set_title(f"Trade-off over {sweep['parameter']}")
-    ax.legend(fontsize=8)
+def _errorbars(points: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Means and the (below, above) distances to the min and max over the cohort."""
+    mean = np.array([p["mean"] for p in points], dtype=float)
+    low = np.array([p["min"] for p in points], dtype=float)
+    high = np.array([p["max"] for p in points], dtype=float)
+    return mean, np.nan_to_num(np.vstack([mean - low, high - mean]))
+
+
+#: Axis labels of the dial plots (braking share in %).
+_DIAL_LABELS = {
+    "yield_error_rad": "leg-ahead error: signed median θ − θr (rad)",
+    "r_h": "human torque ratio R_h",
+    "braking_share": "robot braking work / person's positive work (%)",
+    "torque_met_nm": "torque the person meets: mean τe against their push (N·m)",
+}
+
+
+def _dial_points(dial: dict, preset: str, cell: str, quantity: str) -> list[dict]:
+    points = dial["presets"][preset][cell][quantity]
+    if quantity != "braking_share":
+        return points
+    return [{**p, **{k: 100.0 * p[k] for k in ("mean", "min", "max")}} for p in points]
+
+
+def _assisted_dial_figure(dial: dict, presets: list[str]):
+    """Leg-ahead error against R_h (top) and against the braking share (bottom), one
+    column per assisted cell, one curve per preset, points labelled by the swept value;
+    error bars: min–max over the cohort."""
+    cells = dial["cells"]
+    fig, axes = plt.subplots(2, len(cells), figsize=(5.2 * len(cells), 8.0), squeeze=False)
+    for col, cell in enumerate(cells):
+        for row, x_name in enumerate(("r_h", "braking_share")):
+            ax = axes[row, col]
+            for preset in presets:
+                y, yerr = _errorbars(_dial_points(dial, preset, cell, "yield_error_rad"))
+                x, xerr = _errorbars(_dial_points(dial, preset, cell, x_name))
+                ax.errorbar(x, y, yerr=yerr, xerr=xerr, marker="o", capsize=3,
+                            color=_COLOURS.get(preset), label=f"{preset} preset")
+                for v, xv, yv in zip(dial["values"], x, y, strict=True):
+                    if math.isfinite(xv) and math.isfinite(yv):
+                        ax.annotate(f"{dial['parameter']}={v:g}", (xv, yv), fontsize=7,
+                                    xytext=(4, 4), textcoords="offset points")
+            ax.axhline(0.0, color="k", lw=0.5)
+            ax.set_xlabel(_DIAL_LABELS[x_name])
+            ax.set_ylabel(_DIAL_LABELS["yield_error_rad"])
+            ax.set_title(f"{cell} over {dial['parameter']}", fontsize=10)
+            ax.legend(fontsize=8)
+    fig.tight_layout()
     return fig
+
+
+def _resisted_dial_figure(dial: dict, presets: list[str]):
+    """Torque the resisting person meets (top) and the leg's yield (bottom) against the
+    swept value, one column per resisted cell, one curve per preset; error bars: min–max
+    over the cohort."""
+    cells = dial["cells"]
+    fig, axes = plt.subplots(2, len(cells), figsize=(5.2 * len(cells), 7.5), squeeze=False)
+    labels = {"yield_error_rad": "yield: signed median θ − θr, behind the reference (rad)"}
+    for col, cell in enumerate(cells):
+        for row, name in enumerate(("torque_met_nm", "yield_error_rad")):
+            ax = axes[row, col]
+            for preset in presets:
+                y, yerr = _errorbars(_dial_points(dial, preset, cell, name))
+                ax.errorbar(dial["values"], y, yerr=yerr, marker="o", capsize=3,
+                            color=_COLOURS.get(preset), label=f"{preset} preset")
+            ax.set_xlabel(dial["parameter"])
+            ax.set_ylabel(labels.get(name, _DIAL_LABELS[name]))
+            ax.set_title(f"{cell} over {dial['parameter']}", fontsize=10)
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def dial_verdicts(dial: dict) -> dict[str, dict[str, dict[str, dict]]]:
+    """Preset → cell → quantity → :func:`kneeaan.report.sweep.monotonicity` (the dial's
+    direction applies to its own quantity; the others are judged without a claim)."""
+    return {preset: {cell: {q: monotonicity(points, dial["direction"] if q == dial["quantity"]
+                                            else None)
+                            for q, points in cells[cell].items()}
+                     for cell in dial["cells"]}
+            for preset, cells in dial["presets"].items()}
+
+
+def _dial_section(dial: dict, verdicts: dict, sentence: str) -> str:
+    """The sentence and the table of the numbers behind the dial plots."""
+    shown = ("yield_error_rad", "r_h", "braking_share", "torque_met_nm", "braking_work_j",
+             "human_work_j")
+    rows = []
+    for preset, cells in dial["presets"].items():
+        for cell in dial["cells"]:
+            for i, value in enumerate(dial["values"]):
+                rows.append([preset, cell, f"{value:g}", *(
+                    f"{_fmt(cells[cell][q][i]['mean'])} [{_fmt(cells[cell][q][i]['min'])}, "
+                    f"{_fmt(cells[cell][q][i]['max'])}]" for q in shown),
+                    cells[cell][shown[0]][i]["n"]])
+    yield_name = "yield: leg behind" if dial["parameter"] == "p_s" else "leg-ahead error"
+    header = ["preset", "cell", dial["parameter"], f"{yield_name} (rad)", "R_h",
+              "braking share", "torque met (N·m)", "braking work (J)", "person's work (J)",
+              "n"]
+    verdict_rows = [[preset, cell, q, v["verdict"], v["levels"]]
+                    for preset, cells in verdicts.items() for cell, qs in cells.items()
+                    for q, v in qs.items() if q in ("yield_error_rad", "r_h", "braking_share",
+                                                   "torque_met_nm")]
+    return (f"<p><b>{escape(sentence)}</b></p>"
+            + html.table(header, rows, caption="mean [min, max] over the cohort's sessions")
+            + html.table(["preset", "cell", "quantity", "over the swept values",
+                          "distinguishable levels"], verdict_rows,
+                         caption="monotonicity of each quantity (docs/study.md)"))
 
 
 def _clean(obj):
@@ -239,9 +338,21 @@ def build_study_report(study: dict, out_dir: Path) -> StudyReport:
                         _png(_comparison_figure(cohort, presets, name))))
     figures.append(("study-calibration.png", "HTE and limb identification errors",
                     _png(_calibration_figure(cohort))))
-    if sweep is not None:
-        figures.append(("study-sweep.png", f"compliance vs effort over {sweep['parameter']}",
-                        _png(_sweep_figure(cohort, sweep, presets))))
+    dial = dial_numbers(study)
+    dial_json = None
+    if dial is not None:
+        verdicts = dial_verdicts(dial)
+        sentence = dial_sentence(dial, {p: {c: v[dial["quantity"]] for c, v in cells.items()}
+                                        for p, cells in verdicts.items()})
+        dial_json = {**dial, "verdicts": verdicts, "sentence": sentence}
+        if dial["parameter"] == "p_s":
+            figures.append(("study-sweep.png", f"resisted phases over {dial['parameter']}: "
+                            "torque the person meets and the leg's yield",
+                            _png(_resisted_dial_figure(dial, presets))))
+        else:
+            figures.append(("study-sweep.png", f"assisted phases over {dial['parameter']}: "
+                            "leg-ahead error against R_h and against braking",
+                            _png(_assisted_dial_figure(dial, presets))))
     png_paths = []
     for fname, _, data in figures:
         path = out_dir / fname
@@ -254,7 +365,7 @@ def build_study_report(study: dict, out_dir: Path) -> StudyReport:
                "wall_s": study["wall_s"], "sim_s": sum(s["sim_s"] for s in study["subjects"]),
                "executor": study["executor"], "cohort": cohort, "comparison": rows,
                "calibration_comparison": calibration_rows, "claims": claims,
-               "logs": study.get("logs", [])}
+               "dial": dial_json, "logs": study.get("logs", [])}
     json_path = out_dir / "study.json"
     json_path.write_text(json.dumps(_clean(numbers), indent=2, allow_nan=False) + "\n",
                          encoding="utf-8")
@@ -266,7 +377,7 @@ def build_study_report(study: dict, out_dir: Path) -> StudyReport:
                    _fmt(r.get("difference"))] for r in rows]
     claim_html = "".join(
         html.table(["claim", "holds", "numbers"],
-                   [[c["claim"], "yes" if c["holds"] else "NO",
+                   [[c["claim"], {True: "yes", False: "NO", None: "not judged"}[c["holds"]],
                      ", ".join(f"{k} {_fmt(v)}" for k, v in c["detail"].items())]
                     for c in claims[p]], caption=f"{p} preset")
         for p in presets)
@@ -279,6 +390,7 @@ def build_study_report(study: dict, out_dir: Path) -> StudyReport:
              "and RMS μA/μS. See docs/study.md for why they differ from the paper's.</p>")
     sections = [
         ("Study", intro),
+        *([("The dial", _dial_section(dial, verdicts, sentence))] if dial else []),
         ("The paper's qualitative claims", claim_html),
         ("Side by side with the paper", html.table(header, table_rows)),
         ("Calibration", html.table(["quantity", "paper", "cohort"],

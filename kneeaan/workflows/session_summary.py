@@ -30,7 +30,9 @@ def _percentiles(p) -> dict:
 def _phase(m) -> dict:
     return {"tracking_error_rad": _percentiles(m.tracking_error), "r_h": m.r_h,
             "rms_mu_a": m.rms_mu_a, "rms_mu_s": m.rms_mu_s, "rms_cost": m.rms_cost,
-            "rms_tau_e_nm": m.rms_tau_e, "rms_tau_h_hat_nm": m.rms_tau_h_hat}
+            "rms_tau_e_nm": m.rms_tau_e, "rms_tau_h_hat_nm": m.rms_tau_h_hat,
+            "mean_tau_e_nm": m.mean_tau_e, "braking_work_j": m.braking_work_j,
+            "human_work_j": m.human_work_j}
 
 
 def summarize(control: dict, events: list, *, late_threshold_s: float = 1e-3) -> dict:
@@ -39,7 +41,8 @@ def summarize(control: dict, events: list, *, late_threshold_s: float = 1e-3) ->
     Parameters
     ----------
     control : dict of ndarray
-        ``/control`` datasets.
+        ``/control`` datasets (and ``sim_tau_h``, the simulator's true human torque, for
+        the person's work; without it τ̂h is used).
     events : list of (t_s, kind, message)
     late_threshold_s : float
         Lateness above which a tick counts as a deadline miss, s.
@@ -48,7 +51,8 @@ def summarize(control: dict, events: list, *, late_threshold_s: float = 1e-3) ->
     -------
     dict
         ``phases`` (extension/flexion: tracking error median and quartiles in rad, R_h,
-        RMS μA, μS, cost), ``overall`` (same over both phases), ``deadline_misses``,
+        RMS μA, μS, cost, τe and τ̂h statistics in N·m, the robot's braking work and the
+        person's positive work in J), ``overall`` (same over both phases), ``deadline_misses``,
         ``overrun_ticks``, ``lateness_p99_s``, ``lateness_max_s``, ``ticks``,
         ``duration_s``, ``faults`` (events that are not routine) and ``event_counts``.
     """
@@ -87,7 +91,10 @@ def summarize_log(path: Path) -> dict:
     from kneeaan.storage import read_session_log
 
     log = read_session_log(path)
-    summary = summarize(log.control, log.events)
+    control = dict(log.control)
+    if log.sim is not None and "tau_h" in log.sim:
+        control["sim_tau_h"] = log.sim["tau_h"]
+    summary = summarize(control, log.events)
     summary["log_path"] = str(path)
     summary["complete"] = log.complete
     return summary

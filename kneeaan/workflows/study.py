@@ -44,7 +44,8 @@ from kneeaan.workflows.study_state import (
 __all__ = [
     "PRESET_CHOICES", "SWEEP_PARAMETERS", "Sweep", "StudySpec", "StudyTask", "parse_sweep",
     "load_cohort", "draw_subjects", "plan_tasks", "run_step_task", "run_study",
-    "cohort_metrics", "PHASES", "ACTIVE_PHASE",
+    "cohort_metrics", "PHASES", "ACTIVE_PHASE", "DialSpec", "DIALS", "DIAL_QUANTITIES",
+    "dial_numbers",
 ]
 
 PRESET_CHOICES = ("paper", "safe", "both")
@@ -617,3 +618,124 @@ def metric(cohort: dict, preset: str, condition: str, phase: str, name: str,
             if cell is not None and cell.get(name) is not None:
                 return float(cell[name])
     return math.nan
+
+
+# ------------------------------------------------------------------------------- the dial
+
+
+@dataclass(frozen=True)
+class DialSpec:
+    """What sweeping one parameter is meant to move.
+
+    Attributes
+    ----------
+    cells : tuple of (condition, phase)
+        Where it is judged.
+    quantity : str
+        The one of :data:`DIAL_QUANTITIES` it should move.
+    direction : int or None
+        +1: raising the parameter should raise the quantity; −1: lower it; None: no claim.
+    """
+
+    cells: tuple[tuple[str, str], ...]
+    quantity: str
+    direction: int | None
+
+
+_ASSISTED = (("EA", "extension"), ("FA", "flexion"))
+_RESISTED = (("ER", "extension"), ("FR", "flexion"))
+#: The dials of issue 13: pA opens compliance to an assisting person (the leg runs ahead of
+#: the reference), pS lowers the torque a resisting person meets; r_th (the FLA threshold)
+#: makes no claim and is shown on the assisted phases.
+DIALS = {"p_a": DialSpec(_ASSISTED, "yield_error_rad", +1),
+         "p_s": DialSpec(_RESISTED, "torque_met_nm", -1),
+         "r_th": DialSpec(_ASSISTED, "yield_error_rad", None)}
+#: Per session and cell: θ − θr's median signed so that positive is the leg yielding to the
+#: person (ahead of the reference when assisting, behind it when resisting), rad; R_h, 1;
+#: mean τe, and the mean robot torque against the person's push (−sign·τe; it includes
+#: the robot's share of gravity), N·m; the robot's braking work ∫min(0, τe·θ̇)dt (≤ 0) and
+#: the person's positive work ∫max(0, τh·θ̇)dt (simulator truth), J; braking work as a
+#: share of the person's positive work, 1.
+DIAL_QUANTITIES = ("yield_error_rad", "r_h", "mean_tau_e_nm", "torque_met_nm",
+                   "braking_work_j", "human_work_j", "braking_share")
+
+
+def _dial_values(condition: str, phase: dict) -> dict[str, float]:
+    """The :data:`DIAL_QUANTITIES` of one session's phase summary (NaN where absent)."""
+    from kneeaan.dial import YIELD_SIGN
+
+    def get(name):
+        value = phase.get(name)
+        return math.nan if value is None else float(value)
+
+    sign = YIELD_SIGN[condition]
+    braking, human = get("braking_work_j"), get("human_work_j")
+    return {"yield_error_rad": sign * _median_error(phase), "r_h": get("r_h"),
+            "mean_tau_e_nm": get("mean_tau_e_nm"),
+            "torque_met_nm": -sign * get("mean_tau_e_nm"),
+            "braking_work_j": braking, "human_work_j": human,
+            "braking_share": -braking / human if human > 0 else math.nan}
+
+
+def _median_error(phase: dict) -> float:
+    """The median tracking error θ − θr of a phase summary, rad (NaN where absent)."""
+    value = (phase.get("tracking_error_rad") or {}).get("median")
+    return math.nan if value is None else float(value)
+
+
+def _spread(samples: dict[str, float]) -> dict:
+    finite = {k: v for k, v in samples.items() if math.isfinite(v)}
+    arr = np.array(list(finite.values()), dtype=float)
+    n = int(arr.size)
+    return {"mean": float(arr.mean()) if n else math.nan,
+            "sd": float(arr.std(ddof=1)) if n > 1 else math.nan,
+            "min": float(arr.min()) if n else math.nan,
+            "max": float(arr.max()) if n else math.nan,
+            "n": n, "per_subject": samples}
+
+
+def dial_numbers(study: dict) -> dict | None:
+    """The numbers behind the dial plots of a swept study (None without a sweep).
+
+    For every preset, cell of the swept parameter's :class:`DialSpec` and quantity of
+    :data:`DIAL_QUANTITIES`: per swept value the mean over the cohort's sessions, their
+    standard deviation (``sd``, NaN with one), ``min``, ``max``, ``n`` and ``per_subject``
+    (subject name, with the step label when a subject has several sessions of the
+    condition).
+
+    Returns
+    -------
+    dict or None
+        ``parameter``, ``values``, ``quantity``, ``direction``, ``cells``
+        (``"EA-extension"``...) and ``presets`` (preset → cell → quantity → list over the
+        values).
+    """
+    sweep = study.get("sweep")
+    if not sweep:
+        return None
+    parameter, values = sweep["parameter"], list(sweep["values"])
+    dial = DIALS[parameter]
+    presets: dict[str, dict] = {}
+    for preset in study["presets"]:
+        cells: dict[str, dict] = {}
+        for condition, phase in dial.cells:
+            samples = {(value, q): {} for value in values for q in DIAL_QUANTITIES}
+            for subj in study["subjects"]:
+                steps = [(label, step) for label, step in subj["steps"].items()
+                         if step["kind"] == "session" and step["condition"] == condition]
+                for label, step in steps:
+                    key = subj["name"] if len(steps) == 1 else f"{subj['name']} {label}"
+                    for run in step["runs"]:
+                        summary = (run["metrics"].get("phases") or {}).get(phase)
+                        if run["preset"] != preset or run["value"] not in values \
+                                or not summary:
+                            continue
+                        for q, v in _dial_values(condition, summary).items():
+                            samples[run["value"], q][key] = v
+            cells[f"{condition}-{phase}"] = {
+                q: [{"value": value, **_spread(samples[value, q])} for value in values]
+                for q in DIAL_QUANTITIES}
+        presets[preset] = cells
+    return {"parameter": parameter, "values": values, "quantity": dial.quantity,
+            "direction": dial.direction,
+            "cells": [f"{c}-{p}" for c, p in dial.cells], "presets": presets}
