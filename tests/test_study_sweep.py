@@ -14,23 +14,18 @@ import matplotlib.image
 import pytest
 import tomli_w
 from console import assert_no_traceback, run_kneeaan
+from test_study import TINY
 
 from kneeaan.dial import YIELD_SIGN
 from kneeaan.report.study import build_study_report, dial_verdicts
 from kneeaan.report.sweep import dial_sentence, monotonicity
 from kneeaan.workflows.study import DIAL_QUANTITIES, dial_numbers
 
-SMALL = {
-    "name": "sweep-small",
-    "defaults": {"duration_s": 2.0, "repetitions": 1, "cycles": 1},
-    "steps": [
-        {"kind": "exo-identification", "frequencies_hz": [0.25, 0.5, 1.0]},
-        {"kind": "limb-identification", "frequencies_hz": [0.25, 0.5, 1.0]},
-        {"kind": "hte-calibration", "conditions": ["R", "EA", "FA"]},
-        {"kind": "session", "condition": "EA", "duration_s": 6.0},
-        {"kind": "session", "condition": "FA", "duration_s": 6.0},
-    ],
-}
+#: test_study's tiny protocol, with FA in the HTE calibration and 6 s EA and FA sessions.
+SMALL = {**TINY, "name": "sweep-small", "steps": [
+    *TINY["steps"][:2], {"kind": "hte-calibration", "conditions": ["R", "EA", "FA"]},
+    {"kind": "session", "condition": "EA", "duration_s": 6.0},
+    {"kind": "session", "condition": "FA", "duration_s": 6.0}]}
 
 
 def _points(means, spread=0.0, n=3, values=(0.0, 0.5, 1.0)):
