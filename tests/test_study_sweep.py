@@ -1,9 +1,9 @@
 """The study draws the dial (issue 13, item 7): the sweep's plots, its numbers in
 study.json and the one sentence saying whether the dial is monotonic.
 
-The console-script test runs a small real study (paper-S1, one seed, 2 s calibration
-trials, 6 s EA and FA sessions, pA = 0, 0.5, 1 under `safe`); the wording is tested on
-constructed numbers, and the pS plots on a constructed study under both presets.
+The console-script test runs a small real study (paper-S1, 2 s calibration trials, 6 s EA
+and FA sessions each run with two seeds, pA = 0, 0.5, 1 under `safe`); the wording is
+tested on constructed numbers, and the pS plots on a constructed study under both presets.
 """
 
 import json
@@ -198,7 +198,8 @@ def pa_study(tmp_path_factory):
     protocol.write_text(tomli_w.dumps(SMALL), encoding="utf-8")
     out = home / "study"
     result = run_kneeaan(home, "study", protocol, "--subjects", "paper-S1", "--seed", "1",
-                         "--preset", "safe", "--sweep", "p_a=0,0.5,1", "--out", out,
+                         "--preset", "safe", "--sweep", "p_a=0,0.5,1", "--repeats", "2",
+                         "--out", out,
                          timeout=600)
     return result, out
 
@@ -217,7 +218,7 @@ def test_pa_sweep_through_the_console_script(pa_study):
                                       for p, cells in dial_verdicts(dial).items()})
     assert dial["sentence"] == recomputed
     assert dial["sentence"].startswith("The p_a dial is ")
-    assert "spread is not known" in dial["sentence"]  # one subject
+    assert "steps judged against its spread" in dial["sentence"]  # two seeds per value
     assert escape(dial["sentence"]) in (out / "study.html").read_text()
     assert "The p_a dial is" in result.stderr
     for png in ("study-sweep.png", "study-median_error_rad.png"):
@@ -228,19 +229,47 @@ def test_pa_sweep_through_the_console_script(pa_study):
 def test_pa_sweep_numbers_are_the_sessions_numbers(pa_study):
     _, out = pa_study
     numbers = json.loads((out / "study.json").read_text())
+    assert numbers["repeats"] == 2
     dial = numbers["dial"]
     runs = {r["value"]: r for r in numbers["cohort"]["runs"] if r["preset"] == "safe"}
     for cond, phase in (("EA", "extension"), ("FA", "flexion")):
         points = dial["presets"]["safe"][f"{cond}-{phase}"]
-        for i, value in enumerate(dial["values"]):
-            cell = runs[value]["conditions"][cond][phase]["per_subject"]["paper-S1"]
-            error = points["yield_error_rad"][i]
-            assert error["n"] == 1 and error["value"] == value
-            assert error["mean"] == pytest.approx(YIELD_SIGN[cond] * cell["median_error_rad"])
-            assert points["r_h"][i]["mean"] == pytest.approx(cell["r_h"])
-            braking = points["braking_work_j"][i]["mean"]
-            human = points["human_work_j"][i]["mean"]
-            # the person helps (positive work) and the robot's braking is work it absorbs
-            assert human > 0 and braking <= 0, (cond, value, braking, human)
-            assert points["braking_share"][i]["mean"] == pytest.approx(-braking / human)
         assert set(points) == set(DIAL_QUANTITIES)
+        for i, value in enumerate(dial["values"]):
+            sessions = runs[value]["conditions"][cond][phase]["per_subject"]
+            assert set(sessions) == {"paper-S1", "paper-S1 #2"}  # the two seeds
+            error = points["yield_error_rad"][i]
+            assert error["n"] == 2 and error["value"] == value
+            expected = {k: YIELD_SIGN[cond] * c["median_error_rad"] for k, c in sessions.items()}
+            assert error["per_subject"] == pytest.approx(expected)
+            assert error["mean"] == pytest.approx(sum(expected.values()) / 2)
+            assert (error["min"], error["max"]) == pytest.approx(
+                (min(expected.values()), max(expected.values())))
+            assert len(set(expected.values())) == 2, "the repeats ran with different seeds"
+            assert points["r_h"][i]["per_subject"] == pytest.approx(
+                {k: c["r_h"] for k, c in sessions.items()})
+            for key in sessions:
+                braking = points["braking_work_j"][i]["per_subject"][key]
+                human = points["human_work_j"][i]["per_subject"][key]
+                # the person helps (positive work); the robot's braking is work it absorbs
+                assert human > 0 and braking <= 0, (cond, value, key, braking, human)
+                assert points["braking_share"][i]["per_subject"][key] == pytest.approx(
+                    -braking / human)
+    # every session's log is kept, the repeats apart
+    logs = [e["path"] for e in numbers["logs"] if e["preset"] == "safe"]
+    assert len(logs) == len(set(logs)) == 2 * 3 * 2
+    assert sum("repeat2" in p for p in logs) == 2 * 3
+
+
+def test_repeats_are_tasks_of_their_own():
+    from test_study import _spec
+
+    from kneeaan.workflows.protocol import parse_protocol
+    from kneeaan.workflows.study import _stem, parse_sweep, plan_tasks
+
+    spec = _spec(parse_protocol(SMALL, "small"), names=("paper-S1",), presets=("safe",),
+                 sweep=parse_sweep("p_a=0,1"), repeats=3)
+    sessions = [t for t in plan_tasks(spec) if t.preset is not None]
+    assert len(sessions) == 2 * 2 * 3  # steps x values x repeats
+    assert len({t.key for t in sessions}) == len({_stem(t) for t in sessions}) == 12
+    assert sorted({t.repeat for t in sessions}) == [0, 1, 2]

@@ -31,6 +31,9 @@ def study(
                               help="Run the sessions per value of one controller parameter "
                               "(p_a, p_s, r_th), e.g. p_a=0,0.25,0.5,0.75,1, and report "
                               "whether it is a monotonic dial."),
+    repeats: int = typer.Option(1, "--repeats", min=1, max=100,
+                                help="Runs of every session (per preset and sweep value) "
+                                "with different simulator seeds: the spread over seeds."),
     out: str = typer.Option(None, "--out", help="Report directory (default "
                             "<home>/studies/<stamp>-<protocol>/)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object (report "
@@ -74,7 +77,8 @@ def study(
         given = [name for name, value, default in (
             ("PROTOCOL", protocol, None), ("--out", out, None), ("--preset", preset, "both"),
             ("--subjects", subjects, DEFAULT_SUBJECTS), ("--draw", draw, 0),
-            ("--seed", seed, 0), ("--sweep", sweep, None)) if value != default]
+            ("--seed", seed, 0), ("--sweep", sweep, None), ("--repeats", repeats, 1))
+            if value != default]
         if given:
             raise ConfigError(f"--resume takes the study's own settings; drop "
                               f"{', '.join(given)}")
@@ -88,7 +92,8 @@ def study(
         spec = StudySpec(protocol=loaded,
                          subjects=tuple(s.model_dump(mode="json") for s in cohort),
                          presets=("paper", "safe") if preset == "both" else (preset,),
-                         seed=seed, sweep=parse_sweep(sweep) if sweep else None)
+                         seed=seed, sweep=parse_sweep(sweep) if sweep else None,
+                         repeats=repeats)
         if out is None:
             studies = app_state.home / "studies"
             studies.mkdir(parents=True, exist_ok=True)
@@ -142,5 +147,5 @@ def register(app: typer.Typer) -> None:
         "kneeaan study",
         "kneeaan study protocols/paper-study.toml --preset paper --workers 2 --json",
         "kneeaan study protocols/dial-assist.toml --sweep p_a=0,0.25,0.5,0.75,1",
-        "kneeaan study protocols/dial-resist.toml --draw 3 --sweep p_s=0,0.5,1",
+        "kneeaan study protocols/dial-resist.toml --repeats 4 --sweep p_s=0,0.5,1",
     ))(study)

@@ -252,6 +252,13 @@ def dial_verdicts(dial: dict) -> dict[str, dict[str, dict[str, dict]]]:
             for preset, cells in dial["presets"].items()}
 
 
+def _spread_text(point: dict) -> str:
+    """``mean [min, max]`` of one swept value (the mean alone for one session)."""
+    if point["n"] < 2:
+        return _fmt(point["mean"])
+    return f"{_fmt(point['mean'])} [{_fmt(point['min'])}, {_fmt(point['max'])}]"
+
+
 def _dial_section(dial: dict, verdicts: dict, sentence: str) -> str:
     """The sentence and the table of the numbers behind the dial plots."""
     shown = ("yield_error_rad", "r_h", "braking_share", "torque_met_nm", "braking_work_j",
@@ -260,10 +267,9 @@ def _dial_section(dial: dict, verdicts: dict, sentence: str) -> str:
     for preset, cells in dial["presets"].items():
         for cell in dial["cells"]:
             for i, value in enumerate(dial["values"]):
-                rows.append([preset, cell, f"{value:g}", *(
-                    f"{_fmt(cells[cell][q][i]['mean'])} [{_fmt(cells[cell][q][i]['min'])}, "
-                    f"{_fmt(cells[cell][q][i]['max'])}]" for q in shown),
-                    cells[cell][shown[0]][i]["n"]])
+                rows.append([preset, cell, f"{value:g}",
+                             *(_spread_text(cells[cell][q][i]) for q in shown),
+                             cells[cell][shown[0]][i]["n"]])
     yield_name = "yield: leg behind" if dial["parameter"] == "p_s" else "leg-ahead error"
     header = ["preset", "cell", dial["parameter"], f"{yield_name} (rad)", "R_h",
               "braking share", "torque met (N·m)", "braking work (J)", "person's work (J)",
@@ -361,7 +367,8 @@ def build_study_report(study: dict, out_dir: Path) -> StudyReport:
 
     numbers = {"format": "kneeaan.study-report", "format_version": 1,
                "protocol": study["protocol"], "presets": presets, "sweep": sweep,
-               "seed": study["seed"], "subjects": [s["name"] for s in study["subjects"]],
+               "seed": study["seed"], "repeats": study.get("repeats", 1),
+               "subjects": [s["name"] for s in study["subjects"]],
                "wall_s": study["wall_s"], "sim_s": sum(s["sim_s"] for s in study["subjects"]),
                "executor": study["executor"], "cohort": cohort, "comparison": rows,
                "calibration_comparison": calibration_rows, "claims": claims,
@@ -383,7 +390,9 @@ def build_study_report(study: dict, out_dir: Path) -> StudyReport:
         for p in presets)
     intro = (f"<p>Protocol <b>{escape(study['protocol'])}</b> on "
              f"{len(study['subjects'])} virtual subjects "
-             f"({escape(', '.join(numbers['subjects']))}), seed {study['seed']}, "
+             f"({escape(', '.join(numbers['subjects']))}), seed {study['seed']}"
+             + (f", every session {study['repeats']}× with different seeds"
+                if study.get("repeats", 1) > 1 else "") + ", "
              f"{numbers['sim_s']:.0f} s simulated in {study['wall_s']:.0f} s "
              f"({escape(study['executor'])}). Cohort numbers: medians over "
              "subjects of each subject's median tracking error; means over subjects of R_h "

@@ -55,6 +55,8 @@ PHASES = ("extension", "flexion")
 ACTIVE_PHASE = {"EA": "extension", "ER": "extension", "FA": "flexion", "FR": "flexion"}
 #: Seeds of consecutive subjects are this far apart (steps are 100 apart within a subject).
 SUBJECT_SEED_STRIDE = 10_000
+#: Seeds of a session's repeats (``--repeats``) are this far apart.
+REPEAT_SEED_STRIDE = 100_000_000
 
 #: One task at a time per process: a Dask worker with several threads (or
 #: ``LocalCluster(processes=False)``) must not run two sessions at once, because the loop
@@ -173,6 +175,9 @@ class StudySpec(FrozenModel):
     seed : int
         Seed of the first subject (subject k: ``seed + 10000·k``).
     sweep : Sweep or None
+    repeats : int
+        Runs of every session per preset and sweep value, with different simulator seeds
+        (repeat r: ``+ 10⁸·r``), for the spread over seeds; calibration runs once.
     """
 
     protocol: Protocol
@@ -180,11 +185,13 @@ class StudySpec(FrozenModel):
     presets: tuple[str, ...] = ("paper", "safe")
     seed: int = Field(0, ge=0)
     sweep: Sweep | None = None
+    repeats: int = Field(1, ge=1, le=100)
 
 
 @dataclass(frozen=True)
 class StudyTask:
-    """One step of one subject (for sessions: under one preset and sweep value)."""
+    """One step of one subject (for sessions: under one preset and sweep value, one
+    repeat)."""
 
     key: tuple
     subject: int
@@ -192,14 +199,15 @@ class StudyTask:
     depends_on: tuple | None
     preset: str | None = None
     value: float | None = None
+    repeat: int = 0
 
 
 def plan_tasks(spec: StudySpec) -> list[StudyTask]:
     """The tasks of a study and what each depends on, in submission order.
 
     Calibration steps form a chain per subject; a session step depends on the last
-    calibration step before it (and runs once per preset and sweep value); pauses are no
-    task.
+    calibration step before it (and runs once per preset, sweep value and repeat); pauses
+    are no task.
     """
     values = spec.sweep.values if spec.sweep is not None else (None,)
     tasks: list[StudyTask] = []
@@ -211,10 +219,11 @@ def plan_tasks(spec: StudySpec) -> list[StudyTask]:
             if isinstance(step, SessionStep):
                 for preset in spec.presets:
                     for value in values:
-                        tasks.append(StudyTask((s, position, preset, value), s, position,
-                                               last_cal, preset, value))
+                        for repeat in range(spec.repeats):
+                            tasks.append(StudyTask((s, position, preset, value, repeat), s,
+                                                   position, last_cal, preset, value, repeat))
             else:
-                key = (s, position, None, None)
+                key = (s, position, None, None, 0)
                 tasks.append(StudyTask(key, s, position, last_cal))
                 last_cal = key
     return tasks
@@ -371,7 +380,7 @@ def _subject_id(subject: dict) -> str:
 
 
 def _stem(task: StudyTask) -> str:
-    return task_stem(task.subject, task.position, task.preset, task.value)
+    return task_stem(task.subject, task.position, task.preset, task.value, task.repeat)
 
 
 def run_study(spec: StudySpec, *, workers: int = 2, scheduler: str | None = None,
@@ -433,12 +442,15 @@ def run_study(spec: StudySpec, *, workers: int = 2, scheduler: str | None = None
             prefix = f"step{task.position + 1:02d}"
             if task.value is not None:
                 prefix += f"-{spec.sweep.parameter}={task.value!r}"
+            if task.repeat:
+                prefix += f"-repeat{task.repeat + 1}"
             logs = {"root": str(folder.root), "prefix": prefix,
                     "dir": str(folder.log_dir(subject["name"], task.preset))}
         return {"protocol": protocol_json, "position": task.position, "subject": subject,
                 "logs": logs,
                 "subject_id": _subject_id(subject),
-                "seed": spec.seed + SUBJECT_SEED_STRIDE * task.subject,
+                "seed": (spec.seed + SUBJECT_SEED_STRIDE * task.subject
+                         + REPEAT_SEED_STRIDE * task.repeat),
                 "preset": task.preset, "overrides": overrides,
                 "profiles": (None if task.depends_on is None
                              else outputs[task.depends_on]["profiles"])}
@@ -485,18 +497,21 @@ def run_study(spec: StudySpec, *, workers: int = 2, scheduler: str | None = None
                 entry = steps.setdefault(label, {"kind": "session",
                                                  "condition": step.condition, "runs": []})
                 entry["runs"].append({"preset": task.preset, "value": task.value,
+                                      "repeat": task.repeat,
                                       "completed": out["status"] == "done",
                                       "metrics": out["result"], "logs": out.get("logs", [])})
             else:
                 steps[label] = {"kind": step.kind, **out["result"],
                                 "logs": out.get("logs", [])}
             logs += [{"subject": subject["name"], "step": label, "preset": task.preset,
-                      "value": task.value, "path": path} for path in out.get("logs", [])]
+                      "value": task.value, "repeat": task.repeat, "path": path}
+                     for path in out.get("logs", [])]
         subjects.append({"name": subject["name"], "subject": subject, "steps": steps,
                          "sim_s": sim_s, "cpu_s": cpu_s})
     return {"protocol": spec.protocol.name, "presets": list(spec.presets),
             "sweep": None if spec.sweep is None else spec.sweep.model_dump(mode="json"),
-            "seed": spec.seed, "subjects": subjects, "wall_s": wall_s, "tasks": len(tasks),
+            "seed": spec.seed, "repeats": spec.repeats, "subjects": subjects,
+            "wall_s": wall_s, "tasks": len(tasks),
             "resumed": resumed, "logs": logs,
             "executor": "dask" if scheduler else f"process-pool({workers})"}
 
@@ -521,6 +536,19 @@ def _finish(spec: StudySpec, task: StudyTask, future, outputs: dict,
 # ------------------------------------------------------------------------------- metrics
 
 
+def _session_runs(subject: dict, condition: str):
+    """``(key, run)`` of every session run of ``subject`` in ``condition``; the key is the
+    subject's name, with the step label when it has several sessions of the condition and
+    ``#r`` (1-based) for the repeats after the first."""
+    steps = [(label, step) for label, step in subject["steps"].items()
+             if step["kind"] == "session" and step["condition"] == condition]
+    for label, step in steps:
+        name = subject["name"] if len(steps) == 1 else f"{subject['name']} {label}"
+        for run in step["runs"]:
+            repeat = run.get("repeat", 0)
+            yield (name if not repeat else f"{name} #{repeat + 1}"), run
+
+
 def _nanmean(values) -> float | None:
     arr = np.array([np.nan if v is None else v for v in values], dtype=float)
     return None if arr.size == 0 or np.all(np.isnan(arr)) else float(np.nanmean(arr))
@@ -534,10 +562,11 @@ def _nanmedian(values) -> float | None:
 def cohort_metrics(study: dict) -> dict:
     """The cohort's numbers per preset (and sweep value), condition and phase.
 
-    Per (condition, phase): ``median_error_rad`` is the median over subjects of each
-    subject's median tracking error (θ − θr); ``r_h``, ``rms_mu_a``, ``rms_mu_s`` are means
-    over subjects. Calibration: per subject and mean, the HTE RMSE (N·m), NRMSE, accuracy
-    (%), lead (s) and the limb fit RMSE (N·m).
+    Per (condition, phase): ``median_error_rad`` is the median over the sessions (one per
+    subject and repeat) of each session's median tracking error (θ − θr); ``r_h``,
+    ``rms_mu_a``, ``rms_mu_s`` are means over them; ``per_subject`` holds each session's,
+    keyed as :func:`_session_runs` names them. Calibration: per subject and mean, the HTE
+    RMSE (N·m), NRMSE, accuracy (%), lead (s) and the limb fit RMSE (N·m).
 
     Returns
     -------
@@ -561,14 +590,11 @@ def cohort_metrics(study: dict) -> dict:
             for phase in PHASES:
                 rows = []
                 for subj in subjects:
-                    for step in subj["steps"].values():
-                        if step["kind"] != "session" or step["condition"] != cond:
-                            continue
-                        for run in step["runs"]:
-                            if run["preset"] == preset and run["value"] == value:
-                                ph = (run["metrics"].get("phases") or {}).get(phase)
-                                if ph:
-                                    rows.append((subj["name"], ph))
+                    for key, run in _session_runs(subj, cond):
+                        if run["preset"] == preset and run["value"] == value:
+                            ph = (run["metrics"].get("phases") or {}).get(phase)
+                            if ph:
+                                rows.append((key, ph))
                 if not rows:
                     continue
                 cells[phase] = {
@@ -700,8 +726,7 @@ def dial_numbers(study: dict) -> dict | None:
     For every preset, cell of the swept parameter's :class:`DialSpec` and quantity of
     :data:`DIAL_QUANTITIES`: per swept value the mean over the cohort's sessions, their
     standard deviation (``sd``, NaN with one), ``min``, ``max``, ``n`` and ``per_subject``
-    (subject name, with the step label when a subject has several sessions of the
-    condition).
+    (each session's value, keyed as :func:`_session_runs` names them).
 
     Returns
     -------
@@ -721,17 +746,12 @@ def dial_numbers(study: dict) -> dict | None:
         for condition, phase in dial.cells:
             samples = {(value, q): {} for value in values for q in DIAL_QUANTITIES}
             for subj in study["subjects"]:
-                steps = [(label, step) for label, step in subj["steps"].items()
-                         if step["kind"] == "session" and step["condition"] == condition]
-                for label, step in steps:
-                    key = subj["name"] if len(steps) == 1 else f"{subj['name']} {label}"
-                    for run in step["runs"]:
-                        summary = (run["metrics"].get("phases") or {}).get(phase)
-                        if run["preset"] != preset or run["value"] not in values \
-                                or not summary:
-                            continue
-                        for q, v in _dial_values(condition, summary).items():
-                            samples[run["value"], q][key] = v
+                for key, run in _session_runs(subj, condition):
+                    summary = (run["metrics"].get("phases") or {}).get(phase)
+                    if run["preset"] != preset or run["value"] not in values or not summary:
+                        continue
+                    for q, v in _dial_values(condition, summary).items():
+                        samples[run["value"], q][key] = v
             cells[f"{condition}-{phase}"] = {
                 q: [{"value": value, **_spread(samples[value, q])} for value in values]
                 for q in DIAL_QUANTITIES}

@@ -42,10 +42,12 @@ def safe_name(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
 
 
-def task_stem(subject: int, position: int, preset: str | None, value: float | None) -> str:
+def task_stem(subject: int, position: int, preset: str | None, value: float | None,
+              repeat: int = 0) -> str:
     """File stem of one task's saved output (its key, readable)."""
     stem = f"s{subject:03d}-step{position + 1:02d}-{preset or CALIBRATION_FOLDER}"
-    return stem if value is None else f"{stem}-{value!r}"
+    stem = stem if value is None else f"{stem}-{value!r}"
+    return stem if not repeat else f"{stem}-repeat{repeat + 1}"
 
 
 class StudyFolder:
