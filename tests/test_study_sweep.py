@@ -273,3 +273,24 @@ def test_repeats_are_tasks_of_their_own():
     assert len(sessions) == 2 * 2 * 3  # steps x values x repeats
     assert len({t.key for t in sessions}) == len({_stem(t) for t in sessions}) == 12
     assert sorted({t.repeat for t in sessions}) == [0, 1, 2]
+
+
+def test_the_persons_work_is_the_simulators_true_torque(pa_study):
+    """The summaries' work terms use /sim/tau_h where the log has it, not τ̂h."""
+    from kneeaan.storage import read_session_log
+    from kneeaan.workflows.session_summary import summarize, summarize_log
+
+    _, out = pa_study
+    numbers = json.loads((out / "study.json").read_text())
+    entry = next(e for e in numbers["logs"] if e["preset"] == "safe"
+                 and "session" in e["step"] and e["step"].endswith("EA"))
+    path = out / entry["path"]
+    truth = summarize_log(path)["phases"]["extension"]
+    log = read_session_log(path)
+    estimate = summarize(log.control, log.events)["phases"]["extension"]
+    assert truth["braking_work_j"] == estimate["braking_work_j"]
+    assert truth["human_work_j"] > 0 and truth["human_work_j"] != estimate["human_work_j"]
+    key = "paper-S1" if entry["repeat"] == 0 else f"paper-S1 #{entry['repeat'] + 1}"
+    point = numbers["dial"]["presets"]["safe"]["EA-extension"]["human_work_j"]
+    assert truth["human_work_j"] == pytest.approx(
+        point[numbers["dial"]["values"].index(entry["value"])]["per_subject"][key])
