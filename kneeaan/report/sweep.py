@@ -129,10 +129,14 @@ def _clause(cell: str, verdict: dict, parameter: str, unit: str) -> str:
                 f"{verdict['levels']} distinguishable levels)")
     if kind == "within-spread":
         steps = verdict["unresolved"]
-        which = ", ".join(f"{_step(parameter, s)} ({_num(s['change'], unit)})" for s in steps)
-        return (f"in {cell} its mean {verdict['moves']} at every step ({span}) but "
-                f"{'the step' if len(steps) == 1 else 'the steps'} {which} "
-                f"{'is' if len(steps) == 1 else 'are'} within the spread over the cohort")
+        if len(steps) == 1:
+            which = f"the step {_step(parameter, steps[0])} ({_num(steps[0]['change'], unit)}) is"
+        else:
+            largest = max((s["change"] for s in steps), key=abs)
+            which = (f"the steps {', '.join(_step(parameter, s) for s in steps)} (at most "
+                     f"{_num(largest, unit)}) are")
+        return (f"in {cell} its mean {verdict['moves']} at every step ({span}) but {which} "
+                f"within the spread over the cohort")
     if kind == "wrong-direction":
         return (f"in {cell} it {verdict['moves']} at every step ({span}), against the "
                 f"direction the dial should move it")
