@@ -182,7 +182,7 @@ _DIAL_LABELS = {
     "yield_error_rad": "leg-ahead error: signed median θ − θr (rad)",
     "r_h": "human torque ratio R_h",
     "braking_share": "robot braking work / person's positive work (%)",
-    "torque_met_nm": "torque the person meets: mean τe against their push (N·m)",
+    "torque_met_nm": "torque the person meets (N·m)\nmean τe against their push",
 }
 
 
@@ -226,7 +226,7 @@ def _resisted_dial_figure(dial: dict, presets: list[str]):
     over the cohort."""
     cells = dial["cells"]
     fig, axes = plt.subplots(2, len(cells), figsize=(5.2 * len(cells), 7.5), squeeze=False)
-    labels = {"yield_error_rad": "yield: signed median θ − θr, behind the reference (rad)"}
+    labels = {"yield_error_rad": "yield (rad)\nsigned median θ − θr, behind θr"}
     for col, cell in enumerate(cells):
         for row, name in enumerate(("torque_met_nm", "yield_error_rad")):
             ax = axes[row, col]
