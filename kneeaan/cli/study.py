@@ -29,11 +29,15 @@ def study(
                              help="Seed of the draws and of the simulator (>= 0)."),
     sweep: str = typer.Option(None, "--sweep", metavar="NAME=V1,V2,...",
                               help="Run the sessions per value of one controller parameter "
-                              "(p_a, p_s, r_th), e.g. p_a=0.2,0.5,0.8."),
+                              "(p_a, p_s, r_th), e.g. p_a=0,0.25,0.5,0.75,1, and report "
+                              "whether it is a monotonic dial."),
+    repeats: int = typer.Option(1, "--repeats", min=1, max=100,
+                                help="Runs of every session (per preset and sweep value) "
+                                "with different simulator seeds: the spread over seeds."),
     out: str = typer.Option(None, "--out", help="Report directory (default "
                             "<home>/studies/<stamp>-<protocol>/)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object (report "
-                                  "paths, cohort numbers, claims)."),
+                                  "paths, cohort numbers, claims, the dial's numbers)."),
     resume: str = typer.Option(None, "--resume", metavar="DIR",
                                help="Finish the study in DIR (its output folder) that was "
                                "stopped: its own settings, the finished tasks reused."),
@@ -73,7 +77,8 @@ def study(
         given = [name for name, value, default in (
             ("PROTOCOL", protocol, None), ("--out", out, None), ("--preset", preset, "both"),
             ("--subjects", subjects, DEFAULT_SUBJECTS), ("--draw", draw, 0),
-            ("--seed", seed, 0), ("--sweep", sweep, None)) if value != default]
+            ("--seed", seed, 0), ("--sweep", sweep, None), ("--repeats", repeats, 1))
+            if value != default]
         if given:
             raise ConfigError(f"--resume takes the study's own settings; drop "
                               f"{', '.join(given)}")
@@ -87,7 +92,8 @@ def study(
         spec = StudySpec(protocol=loaded,
                          subjects=tuple(s.model_dump(mode="json") for s in cohort),
                          presets=("paper", "safe") if preset == "both" else (preset,),
-                         seed=seed, sweep=parse_sweep(sweep) if sweep else None)
+                         seed=seed, sweep=parse_sweep(sweep) if sweep else None,
+                         repeats=repeats)
         if out is None:
             studies = app_state.home / "studies"
             studies.mkdir(parents=True, exist_ok=True)
@@ -117,13 +123,19 @@ def study(
     payload = {"html_path": str(report.html_path), "json_path": str(report.json_path),
                "png_paths": [str(p) for p in report.png_paths],
                "wall_s": result["wall_s"], "sim_s": report.numbers["sim_s"],
-               "claims": report.numbers["claims"], "cohort": report.numbers["cohort"]}
+               "claims": report.numbers["claims"], "cohort": report.numbers["cohort"],
+               "dial": report.numbers["dial"]}
     if json_out:
         emit_json(payload)
         return
     for p, claims in report.numbers["claims"].items():
-        held = sum(c["holds"] for c in claims)
-        stderr_console.print(f"{p} preset: {held}/{len(claims)} of the paper's claims hold")
+        held = sum(c["holds"] is True for c in claims)
+        judged = sum(c["holds"] is not None for c in claims)
+        unjudged = f" ({len(claims) - judged} not judged)" if judged < len(claims) else ""
+        stderr_console.print(f"{p} preset: {held}/{judged} of the paper's claims "
+                             f"hold{unjudged}")
+    if report.numbers["dial"] is not None:
+        stderr_console.print(report.numbers["dial"]["sentence"], markup=False)
     stderr_console.print(f"{report.numbers['sim_s']:.0f} s simulated in "
                          f"{result['wall_s']:.1f} s")
     print(report.html_path)
@@ -134,5 +146,6 @@ def register(app: typer.Typer) -> None:
     app.command("study", epilog=examples(
         "kneeaan study",
         "kneeaan study protocols/paper-study.toml --preset paper --workers 2 --json",
-        "kneeaan study --draw 6 --sweep p_a=0.2,0.5,0.8 --out studies/pa-sweep",
+        "kneeaan study protocols/dial-assist.toml --sweep p_a=0,0.25,0.5,0.75,1",
+        "kneeaan study protocols/dial-resist.toml --repeats 4 --sweep p_s=0,0.5,1",
     ))(study)

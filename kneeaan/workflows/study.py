@@ -44,7 +44,8 @@ from kneeaan.workflows.study_state import (
 __all__ = [
     "PRESET_CHOICES", "SWEEP_PARAMETERS", "Sweep", "StudySpec", "StudyTask", "parse_sweep",
     "load_cohort", "draw_subjects", "plan_tasks", "run_step_task", "run_study",
-    "cohort_metrics", "PHASES", "ACTIVE_PHASE",
+    "cohort_metrics", "PHASES", "ACTIVE_PHASE", "DialSpec", "DIALS", "DIAL_QUANTITIES",
+    "dial_numbers",
 ]
 
 PRESET_CHOICES = ("paper", "safe", "both")
@@ -54,6 +55,8 @@ PHASES = ("extension", "flexion")
 ACTIVE_PHASE = {"EA": "extension", "ER": "extension", "FA": "flexion", "FR": "flexion"}
 #: Seeds of consecutive subjects are this far apart (steps are 100 apart within a subject).
 SUBJECT_SEED_STRIDE = 10_000
+#: Seeds of a session's repeats (``--repeats``) are this far apart.
+REPEAT_SEED_STRIDE = 100_000_000
 
 #: One task at a time per process: a Dask worker with several threads (or
 #: ``LocalCluster(processes=False)``) must not run two sessions at once, because the loop
@@ -172,6 +175,9 @@ class StudySpec(FrozenModel):
     seed : int
         Seed of the first subject (subject k: ``seed + 10000·k``).
     sweep : Sweep or None
+    repeats : int
+        Runs of every session per preset and sweep value, with different simulator seeds
+        (repeat r: ``+ 10⁸·r``), for the spread over seeds; calibration runs once.
     """
 
     protocol: Protocol
@@ -179,11 +185,13 @@ class StudySpec(FrozenModel):
     presets: tuple[str, ...] = ("paper", "safe")
     seed: int = Field(0, ge=0)
     sweep: Sweep | None = None
+    repeats: int = Field(1, ge=1, le=100)
 
 
 @dataclass(frozen=True)
 class StudyTask:
-    """One step of one subject (for sessions: under one preset and sweep value)."""
+    """One step of one subject (for sessions: under one preset and sweep value, one
+    repeat)."""
 
     key: tuple
     subject: int
@@ -191,14 +199,15 @@ class StudyTask:
     depends_on: tuple | None
     preset: str | None = None
     value: float | None = None
+    repeat: int = 0
 
 
 def plan_tasks(spec: StudySpec) -> list[StudyTask]:
     """The tasks of a study and what each depends on, in submission order.
 
     Calibration steps form a chain per subject; a session step depends on the last
-    calibration step before it (and runs once per preset and sweep value); pauses are no
-    task.
+    calibration step before it (and runs once per preset, sweep value and repeat); pauses
+    are no task.
     """
     values = spec.sweep.values if spec.sweep is not None else (None,)
     tasks: list[StudyTask] = []
@@ -210,10 +219,11 @@ def plan_tasks(spec: StudySpec) -> list[StudyTask]:
             if isinstance(step, SessionStep):
                 for preset in spec.presets:
                     for value in values:
-                        tasks.append(StudyTask((s, position, preset, value), s, position,
-                                               last_cal, preset, value))
+                        for repeat in range(spec.repeats):
+                            tasks.append(StudyTask((s, position, preset, value, repeat), s,
+                                                   position, last_cal, preset, value, repeat))
             else:
-                key = (s, position, None, None)
+                key = (s, position, None, None, 0)
                 tasks.append(StudyTask(key, s, position, last_cal))
                 last_cal = key
     return tasks
@@ -370,7 +380,7 @@ def _subject_id(subject: dict) -> str:
 
 
 def _stem(task: StudyTask) -> str:
-    return task_stem(task.subject, task.position, task.preset, task.value)
+    return task_stem(task.subject, task.position, task.preset, task.value, task.repeat)
 
 
 def run_study(spec: StudySpec, *, workers: int = 2, scheduler: str | None = None,
@@ -432,12 +442,15 @@ def run_study(spec: StudySpec, *, workers: int = 2, scheduler: str | None = None
             prefix = f"step{task.position + 1:02d}"
             if task.value is not None:
                 prefix += f"-{spec.sweep.parameter}={task.value!r}"
+            if task.repeat:
+                prefix += f"-repeat{task.repeat + 1}"
             logs = {"root": str(folder.root), "prefix": prefix,
                     "dir": str(folder.log_dir(subject["name"], task.preset))}
         return {"protocol": protocol_json, "position": task.position, "subject": subject,
                 "logs": logs,
                 "subject_id": _subject_id(subject),
-                "seed": spec.seed + SUBJECT_SEED_STRIDE * task.subject,
+                "seed": (spec.seed + SUBJECT_SEED_STRIDE * task.subject
+                         + REPEAT_SEED_STRIDE * task.repeat),
                 "preset": task.preset, "overrides": overrides,
                 "profiles": (None if task.depends_on is None
                              else outputs[task.depends_on]["profiles"])}
@@ -484,18 +497,21 @@ def run_study(spec: StudySpec, *, workers: int = 2, scheduler: str | None = None
                 entry = steps.setdefault(label, {"kind": "session",
                                                  "condition": step.condition, "runs": []})
                 entry["runs"].append({"preset": task.preset, "value": task.value,
+                                      "repeat": task.repeat,
                                       "completed": out["status"] == "done",
                                       "metrics": out["result"], "logs": out.get("logs", [])})
             else:
                 steps[label] = {"kind": step.kind, **out["result"],
                                 "logs": out.get("logs", [])}
             logs += [{"subject": subject["name"], "step": label, "preset": task.preset,
-                      "value": task.value, "path": path} for path in out.get("logs", [])]
+                      "value": task.value, "repeat": task.repeat, "path": path}
+                     for path in out.get("logs", [])]
         subjects.append({"name": subject["name"], "subject": subject, "steps": steps,
                          "sim_s": sim_s, "cpu_s": cpu_s})
     return {"protocol": spec.protocol.name, "presets": list(spec.presets),
             "sweep": None if spec.sweep is None else spec.sweep.model_dump(mode="json"),
-            "seed": spec.seed, "subjects": subjects, "wall_s": wall_s, "tasks": len(tasks),
+            "seed": spec.seed, "repeats": spec.repeats, "subjects": subjects,
+            "wall_s": wall_s, "tasks": len(tasks),
             "resumed": resumed, "logs": logs,
             "executor": "dask" if scheduler else f"process-pool({workers})"}
 
@@ -520,6 +536,19 @@ def _finish(spec: StudySpec, task: StudyTask, future, outputs: dict,
 # ------------------------------------------------------------------------------- metrics
 
 
+def _session_runs(subject: dict, condition: str):
+    """``(key, run)`` of every session run of ``subject`` in ``condition``; the key is the
+    subject's name, with the step label when it has several sessions of the condition and
+    ``#r`` (1-based) for the repeats after the first."""
+    steps = [(label, step) for label, step in subject["steps"].items()
+             if step["kind"] == "session" and step["condition"] == condition]
+    for label, step in steps:
+        name = subject["name"] if len(steps) == 1 else f"{subject['name']} {label}"
+        for run in step["runs"]:
+            repeat = run.get("repeat", 0)
+            yield (name if not repeat else f"{name} #{repeat + 1}"), run
+
+
 def _nanmean(values) -> float | None:
     arr = np.array([np.nan if v is None else v for v in values], dtype=float)
     return None if arr.size == 0 or np.all(np.isnan(arr)) else float(np.nanmean(arr))
@@ -533,10 +562,11 @@ def _nanmedian(values) -> float | None:
 def cohort_metrics(study: dict) -> dict:
     """The cohort's numbers per preset (and sweep value), condition and phase.
 
-    Per (condition, phase): ``median_error_rad`` is the median over subjects of each
-    subject's median tracking error (θ − θr); ``r_h``, ``rms_mu_a``, ``rms_mu_s`` are means
-    over subjects. Calibration: per subject and mean, the HTE RMSE (N·m), NRMSE, accuracy
-    (%), lead (s) and the limb fit RMSE (N·m).
+    Per (condition, phase): ``median_error_rad`` is the median over the sessions (one per
+    subject and repeat) of each session's median tracking error (θ − θr); ``r_h``,
+    ``rms_mu_a``, ``rms_mu_s`` are means over them; ``per_subject`` holds each session's,
+    keyed as :func:`_session_runs` names them. Calibration: per subject and mean, the HTE
+    RMSE (N·m), NRMSE, accuracy (%), lead (s) and the limb fit RMSE (N·m).
 
     Returns
     -------
@@ -560,14 +590,11 @@ def cohort_metrics(study: dict) -> dict:
             for phase in PHASES:
                 rows = []
                 for subj in subjects:
-                    for step in subj["steps"].values():
-                        if step["kind"] != "session" or step["condition"] != cond:
-                            continue
-                        for run in step["runs"]:
-                            if run["preset"] == preset and run["value"] == value:
-                                ph = (run["metrics"].get("phases") or {}).get(phase)
-                                if ph:
-                                    rows.append((subj["name"], ph))
+                    for key, run in _session_runs(subj, cond):
+                        if run["preset"] == preset and run["value"] == value:
+                            ph = (run["metrics"].get("phases") or {}).get(phase)
+                            if ph:
+                                rows.append((key, ph))
                 if not rows:
                     continue
                 cells[phase] = {
@@ -617,3 +644,118 @@ def metric(cohort: dict, preset: str, condition: str, phase: str, name: str,
             if cell is not None and cell.get(name) is not None:
                 return float(cell[name])
     return math.nan
+
+
+# ------------------------------------------------------------------------------- the dial
+
+
+@dataclass(frozen=True)
+class DialSpec:
+    """What sweeping one parameter is meant to move.
+
+    Attributes
+    ----------
+    cells : tuple of (condition, phase)
+        Where it is judged.
+    quantity : str
+        The one of :data:`DIAL_QUANTITIES` it should move.
+    direction : int or None
+        +1: raising the parameter should raise the quantity; −1: lower it; None: no claim.
+    """
+
+    cells: tuple[tuple[str, str], ...]
+    quantity: str
+    direction: int | None
+
+
+_ASSISTED = (("EA", "extension"), ("FA", "flexion"))
+_RESISTED = (("ER", "extension"), ("FR", "flexion"))
+#: The dials of issue 13: pA opens compliance to an assisting person (the leg runs ahead of
+#: the reference), pS lowers the torque a resisting person meets; r_th (the FLA threshold)
+#: makes no claim and is shown on the assisted phases.
+DIALS = {"p_a": DialSpec(_ASSISTED, "yield_error_rad", +1),
+         "p_s": DialSpec(_RESISTED, "torque_met_nm", -1),
+         "r_th": DialSpec(_ASSISTED, "yield_error_rad", None)}
+#: Per session and cell: θ − θr's median signed so that positive is the leg yielding to the
+#: person (ahead of the reference when assisting, behind it when resisting), rad; R_h, 1;
+#: mean τe, and the mean robot torque against the person's push (−sign·τe; it includes
+#: the robot's share of gravity), N·m; the robot's braking work ∫min(0, τe·θ̇)dt (≤ 0) and
+#: the person's positive work ∫max(0, τh·θ̇)dt (simulator truth), J; braking work as a
+#: share of the person's positive work, 1.
+DIAL_QUANTITIES = ("yield_error_rad", "r_h", "mean_tau_e_nm", "torque_met_nm",
+                   "braking_work_j", "human_work_j", "braking_share")
+
+
+def _dial_values(condition: str, phase: dict) -> dict[str, float]:
+    """The :data:`DIAL_QUANTITIES` of one session's phase summary (NaN where absent)."""
+    from kneeaan.dial import YIELD_SIGN
+
+    def get(name):
+        value = phase.get(name)
+        return math.nan if value is None else float(value)
+
+    sign = YIELD_SIGN[condition]
+    braking, human = get("braking_work_j"), get("human_work_j")
+    return {"yield_error_rad": sign * _median_error(phase), "r_h": get("r_h"),
+            "mean_tau_e_nm": get("mean_tau_e_nm"),
+            "torque_met_nm": -sign * get("mean_tau_e_nm"),
+            "braking_work_j": braking, "human_work_j": human,
+            "braking_share": -braking / human if human > 0 else math.nan}
+
+
+def _median_error(phase: dict) -> float:
+    """The median tracking error θ − θr of a phase summary, rad (NaN where absent)."""
+    value = (phase.get("tracking_error_rad") or {}).get("median")
+    return math.nan if value is None else float(value)
+
+
+def _spread(samples: dict[str, float]) -> dict:
+    finite = {k: v for k, v in samples.items() if math.isfinite(v)}
+    arr = np.array(list(finite.values()), dtype=float)
+    n = int(arr.size)
+    return {"mean": float(arr.mean()) if n else math.nan,
+            "sd": float(arr.std(ddof=1)) if n > 1 else math.nan,
+            "min": float(arr.min()) if n else math.nan,
+            "max": float(arr.max()) if n else math.nan,
+            "n": n, "per_subject": samples}
+
+
+def dial_numbers(study: dict) -> dict | None:
+    """The numbers behind the dial plots of a swept study (None without a sweep).
+
+    For every preset, cell of the swept parameter's :class:`DialSpec` and quantity of
+    :data:`DIAL_QUANTITIES`: per swept value the mean over the cohort's sessions, their
+    standard deviation (``sd``, NaN with one), ``min``, ``max``, ``n`` and ``per_subject``
+    (each session's value, keyed as :func:`_session_runs` names them).
+
+    Returns
+    -------
+    dict or None
+        ``parameter``, ``values``, ``quantity``, ``direction``, ``cells``
+        (``"EA-extension"``...) and ``presets`` (preset → cell → quantity → list over the
+        values).
+    """
+    sweep = study.get("sweep")
+    if not sweep:
+        return None
+    parameter, values = sweep["parameter"], list(sweep["values"])
+    dial = DIALS[parameter]
+    presets: dict[str, dict] = {}
+    for preset in study["presets"]:
+        cells: dict[str, dict] = {}
+        for condition, phase in dial.cells:
+            samples = {(value, q): {} for value in values for q in DIAL_QUANTITIES}
+            for subj in study["subjects"]:
+                for key, run in _session_runs(subj, condition):
+                    summary = (run["metrics"].get("phases") or {}).get(phase)
+                    if run["preset"] != preset or run["value"] not in values or not summary:
+                        continue
+                    for q, v in _dial_values(condition, summary).items():
+                        samples[run["value"], q][key] = v
+            cells[f"{condition}-{phase}"] = {
+                q: [{"value": value, **_spread(samples[value, q])} for value in values]
+                for q in DIAL_QUANTITIES}
+        presets[preset] = cells
+    return {"parameter": parameter, "values": values, "quantity": dial.quantity,
+            "direction": dial.direction,
+            "cells": [f"{c}-{p}" for c, p in dial.cells], "presets": presets}
