@@ -30,7 +30,13 @@ from pydantic import Field
 
 from kneeaan.config import CONDITIONS, FrozenModel
 from kneeaan.errors import ConfigError, KneeaanError, check_option
-from kneeaan.workflows.protocol import PauseStep, Protocol, SessionStep, step_label
+from kneeaan.workflows.protocol import (
+    HteCalibrationStep,
+    PauseStep,
+    Protocol,
+    SessionStep,
+    step_label,
+)
 from kneeaan.workflows.study_state import (
     StudyFolder,
     keep_logs,
@@ -278,6 +284,10 @@ def _run_step_task(payload: dict) -> dict:
     protocol = Protocol.model_validate(payload["protocol"])
     position = payload["position"]
     step = protocol.steps[position]
+    if isinstance(step, HteCalibrationStep) and step.pause_s is None:
+        # The pause between HTE conditions briefs a person; a virtual one needs none (a
+        # protocol's explicit pause_s is kept). 20 s of simulation per calibration saved.
+        step = step.model_copy(update={"pause_s": 0.0})
     subject_id = payload["subject_id"]
     ticks = [0.0]
 
