@@ -17,9 +17,6 @@ bench_app = typer.Typer(help="Measure speed and accuracy (numbers, not pass/fail
 #: The QP solvers ``bench mpc`` can compare (``MpcSettings.qp_solver``); the first listed
 #: on the command line is the baseline of the ratio columns.
 QP_SOLVERS = ("qrqp", "daqp")
-#: The largest N the condensed (daqp) MPC is built for here: its generated C grows as N^3
-#: (at N = 100 it did not compile within 20 minutes, docs/performance.md).
-DAQP_MAX_INTERVALS = 40
 PHASES = {"build": "building", "loop": "closed loop", "ipopt": "IPOPT reference solves"}
 
 
@@ -69,17 +66,7 @@ def bench_mpc(
     names = _parse_solvers(solvers)
     load_start = os.getloadavg()[0]
     results = []
-    runs = [(n, name) for n in horizons for name in names
-            if not (name == "daqp" and n > DAQP_MAX_INTERVALS)]
-    skipped = sorted({n for n in horizons if n > DAQP_MAX_INTERVALS} if "daqp" in names
-                     else set())
-    if not runs:
-        raise ConfigError(f"--solvers daqp runs only up to N = {DAQP_MAX_INTERVALS} "
-                          f"intervals (its condensed C grows as N^3), got --intervals "
-                          f"{intervals}")
-    if skipped:
-        stderr_console.print(f"daqp skipped at N = {', '.join(map(str, skipped))}: its "
-                             f"condensed C grows as N^3 (N ≤ {DAQP_MAX_INTERVALS})")
+    runs = [(n, name) for n in horizons for name in names]
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=stderr_console) as progress:
         overall = progress.add_task(f"MPC benchmark, {len(runs)} runs", total=len(runs))

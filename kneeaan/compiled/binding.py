@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import weakref
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -69,6 +70,11 @@ class CompiledFunction:
         self._mem = int(getattr(self._lib, f"{name}_checkout")())
         if self._mem < 0:
             raise SolverError(f"{library}: no free memory slot in {name}")
+        release = getattr(self._lib, f"{name}_release")
+        release.argtypes = [ctypes.c_int]
+        # the slot goes back to the library when this object goes (a library's memory
+        # slots are per process, shared by every object loading the same file)
+        weakref.finalize(self, release, self._mem)
         self._fn = getattr(self._lib, name)
         self._fn.restype = ctypes.c_int
         self._fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]

@@ -74,13 +74,32 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def generate_source(functions: list[ca.Function], name: str) -> str:
+class CSource(NamedTuple):
+    """Hand-written C appended to a generated library: ``code`` defines the function
+    ``name`` with the generated API (``<name>``, ``_work``, ``_n_in``, ``_n_out``,
+    ``_incref``, ``_checkout``, ``_release``), typically glue calling the library's
+    generated functions and a solver's C API."""
+
+    name: str
+    code: str
+
+
+def part_name(part: ca.Function | CSource) -> str:
+    """Name of the function a library part defines."""
+    return part.name if isinstance(part, CSource) else part.name()
+
+
+def generate_source(functions: list[ca.Function | CSource], name: str) -> str:
     """C source of ``functions`` and their dependencies in one file (casadi
-    ``CodeGenerator``; shared dependencies are emitted once)."""
+    ``CodeGenerator``; shared dependencies are emitted once), then any ``CSource``."""
     generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    extra = []
     for function in functions:
-        generator.add(function)
-    return generator.dump()
+        if isinstance(function, CSource):
+            extra.append(function.code)
+        else:
+            generator.add(function)
+    return "\n".join([generator.dump(), *extra])
 
 
 def cache_key(source: str, description: dict, compiler: str,
@@ -171,7 +190,7 @@ def compile_libraries(libraries: list[LibrarySource], cache_dir: Path, compiler:
     return targets
 
 
-def build_functions(groups: dict[str, list[ca.Function]], description: dict,
+def build_functions(groups: dict[str, list[ca.Function | CSource]], description: dict,
                     flags: tuple[str, ...], cache_dir: Path | str | None = None, *,
                     link: tuple[str, ...] = (),
                     on_compile: Callable[[float], None] | None = None
@@ -181,7 +200,7 @@ def build_functions(groups: dict[str, list[ca.Function]], description: dict,
     Parameters
     ----------
     groups : dict
-        Library name → the casadi Functions it holds.
+        Library name → the casadi Functions (and ``CSource`` parts) it holds.
     description : dict
         JSON-able description of what is computed (part of the cache key).
     flags : tuple of str
@@ -216,7 +235,7 @@ def build_functions(groups: dict[str, list[ca.Function]], description: dict,
     directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     paths = compile_libraries(sources, directory, compiler, flags, link,
                               on_compile=on_compile)
-    functions = {f.name(): CompiledFunction(path, f.name(), lib.name)
+    functions = {part_name(f): CompiledFunction(path, part_name(f), lib.name)
                  for lib, path in zip(sources, paths, strict=True) for f in groups[lib.name]}
     return functions, tuple(paths)
 

@@ -171,15 +171,19 @@ STEP_BUILDERS = {
 }
 
 
-def _functions(settings: MpcSettings) -> dict[str, list[ca.Function]]:
-    """The generated functions by library."""
+def _functions(settings: MpcSettings) -> dict[str, list]:
+    """The generated functions (and C parts, ``codegen.CSource``) by library."""
     ocp = build_ocp(OcpStructure.from_settings(settings))
     tick, cold = settings.qp_max_iter_tick, settings.qp_max_iter
     hard, soft = STEP_BUILDERS[settings.qp_solver]
+
+    def parts(built) -> list:  # the condensed step is several parts of its library
+        return list(built) if isinstance(built, list) else [built]
+
     return {
-        TICK_LIBRARY: [hard(ocp, settings, HARD, max_iter=tick),
+        TICK_LIBRARY: [*parts(hard(ocp, settings, HARD, max_iter=tick)),
                        soft(ocp, settings, SOFT, max_iter=tick)],
-        COLD_LIBRARY: [hard(ocp, settings, HARD_COLD, max_iter=cold),
+        COLD_LIBRARY: [*parts(hard(ocp, settings, HARD_COLD, max_iter=cold)),
                        soft(ocp, settings, SOFT_COLD, max_iter=cold)],
     }
 
@@ -275,7 +279,9 @@ class MpcSolver:
                 "kneeaan.mpc: no C compiler found ($CC, cc, gcc, clang); using the "
                 "interpreted casadi solver, about 100x slower than the compiled one and "
                 "not fit for a 500 Hz loop", RuntimeWarning, stacklevel=2)
-            engine = _InterpretedEngine({f.name(): f for group in functions.values()
+            # the condensed step is C glue: interpreted, the sparse step stands in for it
+            interpreted = _functions(settings.model_copy(update={"qp_solver": "qrqp"}))
+            engine = _InterpretedEngine({f.name(): f for group in interpreted.values()
                                          for f in group})
             return cls(settings, params, engine)
         compiled, paths = built
