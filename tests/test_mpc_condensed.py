@@ -2,8 +2,10 @@
 
 Random instances with active torque and state bounds and human torques up to ±20 N·m
 (``tests/test_mpc_solver.random_instance``): the converged solver is within 1e-6 of
-IPOPT's objective, and one SQP iteration gives the same step, multipliers and diagnostics
-as the sparse qrqp iteration (the condensed QP is the same QP).
+IPOPT's objective, and one SQP iteration (the compiled glue: numerical condensing, DAQP's
+C API, expansion) gives the sparse qrqp iteration's step, multipliers and diagnostics, or
+a better step where qrqp stops short; the warm start of DAQP's working set does not change
+the solution.
 """
 
 
@@ -12,6 +14,7 @@ import numpy as np
 import pytest
 from test_mpc_solver import check_bounds, random_instance
 
+from kneeaan.errors import SolverError
 from kneeaan.model import KneeParams
 from kneeaan.mpc import MpcSettings, MpcStatus, ReferenceSolver
 from kneeaan.mpc.condensed import build_condensed_hard_step
@@ -53,42 +56,67 @@ def test_converged_condensed_solver_is_within_1e6_of_ipopt(mpc_solver):
 
 
 @pytest.fixture(scope="module")
-def steps():
+def steps(mpc_cache_dir):
+    """The compiled hard steps of both solvers (the condensed one exists only compiled),
+    each called as ``step(w, lam_w, lam_g, p) -> (status, outputs)``."""
+    from kneeaan.mpc.solver import HARD_COLD, MpcSolver
+
     settings = MpcSettings(intervals=N)
-    ocp = build_ocp(OcpStructure.from_settings(settings))
-    return (settings, build_hard_step(ocp, settings, "sparse", max_iter=1000),
-            build_condensed_hard_step(ocp, settings, "condensed", max_iter=1000))
+    structure = OcpStructure.from_settings(settings)
+    built = {}
+    for qp in ("qrqp", "daqp"):
+        solver = MpcSolver.build(settings.model_copy(update={"qp_solver": qp}), S1,
+                                 cache_dir=mpc_cache_dir)
+        assert solver.backend == "compiled"
+        function = solver._engine._functions[HARD_COLD]
+
+        def call(w, lam_w, lam_g, p, function=function):
+            outs = [np.zeros(structure.n_w), np.zeros(structure.n_w),
+                    np.zeros(structure.n_g), np.zeros(structure.n_w), np.zeros(6)]
+            ins = [np.ascontiguousarray(v, dtype=float) for v in (w, lam_w, lam_g, p)]
+            return function.bind(ins, outs)(), outs
+
+        built[qp] = call
+    return settings, built["qrqp"], built["daqp"]
 
 
-def test_one_iteration_solves_the_sparse_qp_at_least_as_well(steps):
-    """Along the sparse solver's iterates the condensed QP's step is feasible, its QP
-    objective is never above the sparse one's (qrqp stops ~1e-5 short at times: then
-    DAQP's is lower) and on most steps the two are the same step."""
-    settings, sparse, condensed = steps
+def _instances(settings, seed):
+    """(w, p) along the sparse solver's first iterates from a cold guess on random
+    instances (active torque and state bounds, τh to ±20 N·m)."""
     structure = OcpStructure.from_settings(settings)
     layout = param_layout(N)
-    ocp = build_ocp(structure)
-    lin = hard_linearisation(ocp)
-    w_red = ocp.w[lin.idx.reduced.tolist()]
-    qp = ca.Function("qp", [ocp.w, ocp.p],
-                     [lin.hess, lin.grad, lin.g_dyn, lin.jac_g, lin.lbx - w_red,
-                      lin.ubx - w_red])
-    rng = np.random.default_rng(3)
-    compared = same = with_state_bound = 0
+    rng = np.random.default_rng(seed)
     for _ in range(30):
         theta, theta_dot, theta_ref, tau_h, m = random_instance(rng, settings)
         p = np.zeros(structure.n_p)
         p[0], p[1] = theta, theta_dot
         p[layout.theta_ref], p[layout.tau_h_hat], p[layout.mode_weight] = theta_ref, tau_h, m
         p[layout.constants] = constants_vector(settings, S1)
-        w = initial_guess(structure, theta, theta_dot, S1, settings)
-        zeros_w, zeros_g = np.zeros(structure.n_w), np.zeros(structure.n_g)
+        yield initial_guess(structure, theta, theta_dot, S1, settings), p
+
+
+def test_one_iteration_solves_the_sparse_qp_at_least_as_well(steps):
+    """Along the sparse solver's iterates the condensed QP's step is feasible, its QP
+    objective is never above the sparse one's (qrqp stops short at times: then DAQP's is
+    lower) and on most steps the two are the same step, multipliers included."""
+    settings, sparse, condensed = steps
+    structure = OcpStructure.from_settings(settings)
+    ocp = build_ocp(structure)
+    lin = hard_linearisation(ocp)
+    w_red = ocp.w[lin.idx.reduced.tolist()]
+    qp = ca.Function("qp", [ocp.w, ocp.p],
+                     [lin.hess, lin.grad, lin.g_dyn, lin.jac_g, lin.lbx - w_red,
+                      lin.ubx - w_red])
+    compared = same = with_state_bound = 0
+    zeros_w, zeros_g = np.zeros(structure.n_w), np.zeros(structure.n_g)
+    for w, p in _instances(settings, 3):
         for _ in range(3):  # along the sparse solver's own iterates
-            try:
-                ours = [np.asarray(v).ravel() for v in sparse(w, zeros_w, zeros_g, p)]
-            except RuntimeError:  # the hard QP is infeasible here: no comparison
+            rc, ours = sparse(w, zeros_w, zeros_g, p)
+            if rc != 0:  # the hard QP is infeasible here: no comparison
+                assert condensed(w, zeros_w, zeros_g, p)[0] != 0
                 break
-            theirs = [np.asarray(v).ravel() for v in condensed(w, zeros_w, zeros_g, p)]
+            rc, theirs = condensed(w, zeros_w, zeros_g, p)
+            assert rc == 0
             hess, grad, c, jac, lb, ub = (ca.DM(v).full() for v in qp(w, p))
             values = []
             for out in (ours, theirs):
@@ -99,8 +127,63 @@ def test_one_iteration_solves_the_sparse_qp_at_least_as_well(steps):
             assert values[1] <= values[0] + 1e-9 * max(1.0, abs(values[0]))
             assert theirs[4][INFO_QP_VIOLATION] <= 1e-9
             compared += 1
-            same += np.max(np.abs(ours[0] - theirs[0])) <= 1e-7
+            if np.max(np.abs(ours[0] - theirs[0])) <= 1e-7:
+                same += 1
+                # the same solution has the same multipliers (the soft layout's, from
+                # DAQP's bound multipliers and the recursion of the stationarity)
+                scale = 1.0 + np.max(np.abs(ours[2]))
+                assert np.max(np.abs(ours[2] - theirs[2])) <= 1e-5 * scale
+                assert abs(ours[4][INFO_DUAL_RATIO] - theirs[4][INFO_DUAL_RATIO]) <= 1e-6
             with_state_bound += theirs[4][INFO_DUAL_RATIO] > 0
             w = ours[0]
     assert compared >= 30 and same >= 0.8 * compared, (compared, same)
     assert with_state_bound >= 5, with_state_bound
+
+
+def test_warm_start_of_the_working_set_changes_nothing_but_the_work(steps):
+    """The working set comes from the multipliers given: started from the solution's own
+    multipliers, from zero ones or from wrong ones (every bound marked active), DAQP
+    ends at the same QP solution."""
+    settings, _, condensed = steps
+    structure = OcpStructure.from_settings(settings)
+    zeros_w, zeros_g = np.zeros(structure.n_w), np.zeros(structure.n_g)
+    checked = 0
+    for w, p in _instances(settings, 7):
+        rc, cold = condensed(w, zeros_w, zeros_g, p)
+        if rc != 0:
+            continue
+        warm_rc, warm = condensed(w, cold[1], cold[2], p)
+        wrong_rc, wrong = condensed(w, np.ones(structure.n_w), -np.ones(structure.n_g), p)
+        assert warm_rc == 0 and wrong_rc == 0
+        for out in (warm, wrong):
+            assert np.max(np.abs(out[0] - cold[0])) <= 1e-8
+            assert out[4][INFO_QP_VIOLATION] <= 1e-9
+        checked += 1
+    assert checked >= 20, checked
+
+
+def test_condensed_step_without_compiler_falls_back_to_the_sparse_step(monkeypatch,
+                                                                      tmp_path):
+    """The condensed step is C: without a compiler the solver interprets the sparse one
+    (same QP) and still solves."""
+    from kneeaan.compiled import codegen
+    from kneeaan.mpc.solver import MpcSolver
+
+    monkeypatch.setattr(codegen, "find_compiler", lambda: None)
+    settings = MpcSettings(intervals=5, horizon_s=0.05, qp_solver="daqp")
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        solver = MpcSolver.build(settings, S1, cache_dir=tmp_path)
+    assert solver.backend == "interpreted"
+    n = settings.intervals
+    result = solver.step(0.5, 0.0, np.full(n + 1, 0.6), np.zeros(n), np.ones(n))
+    assert result.status is MpcStatus.OK
+
+
+def test_glue_refuses_a_problem_it_does_not_condense():
+    """The glue's recursion assumes rows F(x_k, u_k) − x_{k+1}: anything else is refused
+    when the code is generated, not miscomputed."""
+    settings = MpcSettings(intervals=4, horizon_s=0.04)
+    ocp = build_ocp(OcpStructure.from_settings(settings))
+    broken = ocp.__class__(**{**ocp.__dict__, "g": ocp.g * 2})
+    with pytest.raises(SolverError, match="continuity row"):
+        build_condensed_hard_step(broken, settings, "broken", max_iter=10)
