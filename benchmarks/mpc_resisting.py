@@ -11,7 +11,7 @@ change of the machine hits both.
 Usage::
 
     .venv/bin/python benchmarks/mpc_resisting.py [--solvers qrqp,daqp] [--seeds 8]
-        [--duration 8] [--json]
+        [--duration 8] [--presets paper,safe] [--json]
 """
 
 from __future__ import annotations
@@ -40,16 +40,19 @@ def main() -> None:
     parser.add_argument("--solvers", default="qrqp,daqp")
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--duration", type=float, default=8.0, help="s per run")
+    parser.add_argument("--presets", default=",".join(PRESETS),
+                        help="comma-separated (to split the sweep over processes)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    presets = [s.strip() for s in args.presets.split(",") if s.strip()]
     laws = {(preset, solver): ControlLaw.from_config(
         truth_config(preset, mpc={"qp_solver": solver}))
-        for preset in PRESETS for solver in solvers}
+        for preset in presets for solver in solvers}
     totals = {s: {"runs": 0, "mpc_failures": 0, "safe_stops": 0, "errors": [],
                   "solve": []} for s in solvers}
     per_run: dict[tuple, dict] = {}
-    for preset in PRESETS:
+    for preset in presets:
         for condition in CONDITIONS:
             for seed in range(1, args.seeds + 1):
                 for solver in solvers:
@@ -65,9 +68,12 @@ def main() -> None:
                     t["solve"].append(rec["solve_time"][rec["solve_time"] > 0])
                     per_run[preset, condition, seed, solver] = float(
                         np.sqrt(np.mean(error**2)))
-                print(f"{preset} {condition} seed {seed}: " + ", ".join(
-                    f"{s} RMS {per_run[preset, condition, seed, s] * 1e3:.2f} mrad"
-                    for s in solvers), file=sys.stderr, flush=True)
+                    print(f"{preset} {condition} seed {seed} {solver}: RMS "
+                          f"{per_run[preset, condition, seed, solver] * 1e3:.3f} mrad, "
+                          f"{run.kinds.count('mpc-failure')} failed steps, "
+                          f"{run.kinds.count('safe-stop')} safe stops, solve max "
+                          f"{rec['solve_time'].max() * 1e6:.0f} µs", file=sys.stderr,
+                          flush=True)
     out = {"duration_s": args.duration, "seeds": args.seeds, "solvers": {}}
     for solver, t in totals.items():
         error = np.concatenate(t["errors"])

@@ -22,7 +22,6 @@ from kneeaan.mpc.ocp import OcpStructure, build_ocp, constants_vector, initial_g
 from kneeaan.mpc.sqp import (
     INFO_DUAL_RATIO,
     INFO_QP_VIOLATION,
-    build_hard_step,
     hard_linearisation,
 )
 

@@ -65,11 +65,11 @@ class MpcSettings(FrozenModel):
         1e-9, gt=0, description="converged when the SQP step's max-norm falls below this"
     )
     qp_solver: Literal["qrqp", "daqp"] = Field(
-        "qrqp", description="QP of a tick's hard-bounded SQP iteration: 'qrqp' solves the "
-        "sparse multiple-shooting QP with casadi's qrqp (kneeaan.mpc.sqp); 'daqp' condenses "
+        "daqp", description="QP of a tick's hard-bounded SQP iteration: 'daqp' condenses "
         "it to the N inputs and solves it with DAQP, a dual active-set solver for embedded "
-        "MPC (kneeaan.mpc.condensed; the soft-bounded fallback stays qrqp). Same solution; "
-        "'daqp' is not the default: not faster enough to pay for itself (docs/mpc.md)")
+        "MPC, through its C API (kneeaan.mpc.condensed); 'qrqp' (the solver before issue "
+        "16) solves the sparse multiple-shooting QP with casadi's qrqp (kneeaan.mpc.sqp). "
+        "Same QP; the soft-bounded fallback is qrqp's with both (docs/mpc.md)")
     qp_dual_inf_tol: float = Field(1e-6, gt=0, description="qrqp dual_inf_tol")
     qp_constr_viol_tol: float = Field(
         1e-12, gt=0, description="qrqp constr_viol_tol; its ratio to qp_dual_inf_tol is how "
