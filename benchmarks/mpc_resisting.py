@@ -52,9 +52,10 @@ def main() -> None:
     totals = {s: {"runs": 0, "mpc_failures": 0, "safe_stops": 0, "errors": [],
                   "solve": []} for s in solvers}
     per_run: dict[tuple, dict] = {}
-    for preset in presets:
-        for condition in CONDITIONS:
-            for seed in range(1, args.seeds + 1):
+    # seeds outermost: a sweep stopped early has covered every preset and condition
+    for seed in range(1, args.seeds + 1):
+        for preset in presets:
+            for condition in CONDITIONS:
                 for solver in solvers:
                     run = run_law(laws[preset, solver], condition, args.duration,
                                   seed=seed)

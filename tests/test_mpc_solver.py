@@ -1,7 +1,6 @@
 """The compiled MPC against a converged IPOPT solve of the same problem (issue 4)."""
 
 import math
-import time
 from dataclasses import asdict
 
 import numpy as np
@@ -146,11 +145,14 @@ def test_nonfinite_measurement_is_reported_with_last_good_plan(mpc_solver):
     assert again.ok
 
 
-def test_second_build_loads_the_cached_library_fast(mpc_solver, mpc_cache_dir):
+def test_second_build_loads_the_cached_library(mpc_solver, mpc_cache_dir):
+    """Other model parameters are runtime constants: the second build compiles nothing
+    (no compile notice) and loads the first one's library."""
     first = mpc_solver(RTI, S1)
-    t0 = time.perf_counter()
-    second = MpcSolver.build(RTI, KneeParams(0.05, 0.03, 2.0), cache_dir=mpc_cache_dir)
-    assert time.perf_counter() - t0 < 1.0
+    compiled = []
+    second = MpcSolver.build(RTI, KneeParams(0.05, 0.03, 2.0), cache_dir=mpc_cache_dir,
+                             on_compile=compiled.append)
+    assert compiled == []
     assert second.library == first.library and second.backend == "compiled"
     # a different structure has a different key
     other = codegen.cache_key("x", asdict(OcpStructure.from_settings(RTI.model_copy(
