@@ -177,7 +177,7 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
         subopt.append((mine - ref.objective) / max(abs(ref.objective), 1e-12))
         ipopt_us.append(ref.solve_time_s * 1e6)
     return ClosedLoopBenchmark(
-        settings.qp_solver, n, ticks, solve_us, float(np.sqrt(np.mean(errors**2))),
+        settings.hard_qp_solver, n, ticks, solve_us, float(np.sqrt(np.mean(errors**2))),
         float(np.max(np.abs(taus))),
         (float(thetas.min()), float(thetas.max())),
         (float(theta_dots.min()), float(theta_dots.max())), failures, solver.soft_solves,

@@ -9,6 +9,10 @@ from pydantic import Field, field_validator, model_validator
 from kneeaan.config import FrozenModel
 
 TorqueReference = Literal["zero", "gravity", "need"]
+#: Largest N for which ``qp_solver = "auto"`` takes the condensed QP (DAQP): measured, the
+#: condensed step is faster than the sparse one at N = 20 and 3.5× slower at N = 100
+#: (docs/performance.md).
+DAQP_MAX_INTERVALS = 40
 
 
 class MpcSettings(FrozenModel):
@@ -64,12 +68,14 @@ class MpcSettings(FrozenModel):
     step_tolerance: float = Field(
         1e-9, gt=0, description="converged when the SQP step's max-norm falls below this"
     )
-    qp_solver: Literal["qrqp", "daqp"] = Field(
-        "daqp", description="QP of a tick's hard-bounded SQP iteration: 'daqp' condenses "
+    qp_solver: Literal["auto", "qrqp", "daqp"] = Field(
+        "auto", description="QP of a tick's hard-bounded SQP iteration: 'daqp' condenses "
         "it to the N inputs and solves it with DAQP, a dual active-set solver for embedded "
         "MPC, through its C API (kneeaan.mpc.condensed); 'qrqp' (the solver before issue "
-        "16) solves the sparse multiple-shooting QP with casadi's qrqp (kneeaan.mpc.sqp). "
-        "Same QP; the soft-bounded fallback is qrqp's with both (docs/mpc.md)")
+        "16) solves the sparse multiple-shooting QP with casadi's qrqp (kneeaan.mpc.sqp); "
+        "'auto': daqp up to DAQP_MAX_INTERVALS intervals, qrqp beyond (the condensed QP's "
+        "cost grows as N³, the sparse one's as N). Same QP; the soft-bounded fallback is "
+        "qrqp's with both (docs/mpc.md)")
     qp_dual_inf_tol: float = Field(1e-6, gt=0, description="qrqp dual_inf_tol")
     qp_constr_viol_tol: float = Field(
         1e-12, gt=0, description="qrqp constr_viol_tol; its ratio to qp_dual_inf_tol is how "
@@ -111,6 +117,14 @@ class MpcSettings(FrozenModel):
         if lo > 0 or hi < 0:
             raise ValueError(f"tau_bounds must contain 0 N·m, got {self.tau_bounds!r}")
         return self
+
+    @property
+    def hard_qp_solver(self) -> str:
+        """The QP solver of the hard-bounded iteration, ``"qrqp"`` or ``"daqp"`` (``auto``
+        resolved by the horizon)."""
+        if self.qp_solver != "auto":
+            return self.qp_solver
+        return "daqp" if self.intervals <= DAQP_MAX_INTERVALS else "qrqp"
 
     @property
     def dt_s(self) -> float:

@@ -164,7 +164,7 @@ class _InterpretedEngine:
         return run
 
 
-#: The step builders by ``MpcSettings.qp_solver``: (hard-bounded, soft-bounded).
+#: The step builders by ``MpcSettings.hard_qp_solver``: (hard-bounded, soft-bounded).
 STEP_BUILDERS = {
     "daqp": (build_condensed_hard_step, build_soft_step),
     "qrqp": (build_hard_step, build_soft_step),
@@ -175,7 +175,7 @@ def _functions(settings: MpcSettings) -> dict[str, list]:
     """The generated functions (and C parts, ``codegen.CSource``) by library."""
     ocp = build_ocp(OcpStructure.from_settings(settings))
     tick, cold = settings.qp_max_iter_tick, settings.qp_max_iter
-    hard, soft = STEP_BUILDERS[settings.qp_solver]
+    hard, soft = STEP_BUILDERS[settings.hard_qp_solver]
 
     def parts(built) -> list:  # the condensed step is several parts of its library
         return list(built) if isinstance(built, list) else [built]
@@ -191,9 +191,9 @@ def _functions(settings: MpcSettings) -> dict[str, list]:
 def build_description(settings: MpcSettings) -> tuple[dict, tuple[str, ...], tuple[str, ...]]:
     """``(cache description, compiler flags, link inputs)`` of the MPC's libraries."""
     description = {**asdict(OcpStructure.from_settings(settings)),
-                   "qp_solver": settings.qp_solver}
+                   "qp_solver": settings.hard_qp_solver}
     flags, link = tuple(settings.compile_flags), ()
-    if settings.qp_solver == "daqp":
+    if settings.hard_qp_solver == "daqp":
         include, link = daqp_build_args()
         flags += include
     return description, flags, link
