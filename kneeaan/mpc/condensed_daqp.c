@@ -129,6 +129,8 @@ static int kn_daqp(kn_slot* s, int factor) {
     result.x = s->x;
     result.lam = s->lam;
     daqp_solve(&result, &s->work);
+    /* the iteration limit is the tick's, over all runs: what is left for the next one */
+    s->settings.iter_limit -= s->work.iterations - 1;
     return result.exitflag == EXIT_OPTIMAL ? 0 : 1;
 }
 
@@ -230,9 +232,12 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     }
     /* DAQP on these; while its solution violates a state row, again with those rows
      * added (from the solution's working set). A relaxation's solution that satisfies
-     * every row is the QP's solution. Rows only come in: at most 2N + 1 solves. */
+     * every row is the QP's solution. Rows only come in: at most 2N + 1 solves, and
+     * KN_ITER_LIMIT DAQP iterations in all. */
+    s->settings.iter_limit = KN_ITER_LIMIT;
     if (kn_daqp(s, 1)) return 1;
     while (kn_add_violated(s)) {
+        if (s->settings.iter_limit <= 1) return 1;  /* no iteration left */
         for (i = 0; i < s->work.m; ++i) s->sense[i] = kn_sense(s->lam[i]);
         if (kn_daqp(s, 0)) return 1;
     }
