@@ -186,3 +186,16 @@ def test_glue_refuses_a_problem_it_does_not_condense():
     broken = ocp.__class__(**{**ocp.__dict__, "g": ocp.g * 2})
     with pytest.raises(SolverError, match="continuity row"):
         build_condensed_hard_step(broken, settings, "broken", max_iter=10)
+
+
+def test_auto_takes_the_condensed_qp_for_short_horizons_only():
+    """``qp_solver = "auto"`` (the default): DAQP up to N = 40, where it is faster, the
+    sparse qrqp QP beyond (the condensed QP's cost grows as N³); explicit choices stand."""
+    from kneeaan.mpc.settings import DAQP_MAX_INTERVALS
+
+    assert MpcSettings().qp_solver == "auto"
+    assert MpcSettings(intervals=20).hard_qp_solver == "daqp"
+    assert MpcSettings(intervals=DAQP_MAX_INTERVALS).hard_qp_solver == "daqp"
+    assert MpcSettings(intervals=DAQP_MAX_INTERVALS + 1).hard_qp_solver == "qrqp"
+    assert MpcSettings(intervals=100, qp_solver="daqp").hard_qp_solver == "daqp"
+    assert MpcSettings(intervals=20, qp_solver="qrqp").hard_qp_solver == "qrqp"
