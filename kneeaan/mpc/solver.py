@@ -164,22 +164,26 @@ class _InterpretedEngine:
         return run
 
 
-#: The step builders by ``MpcSettings.qp_solver``: (hard-bounded, soft-bounded).
+#: The step builders by ``MpcSettings.hard_qp_solver``: (hard-bounded, soft-bounded).
 STEP_BUILDERS = {
     "daqp": (build_condensed_hard_step, build_soft_step),
     "qrqp": (build_hard_step, build_soft_step),
 }
 
 
-def _functions(settings: MpcSettings) -> dict[str, list[ca.Function]]:
-    """The generated functions by library."""
+def _functions(settings: MpcSettings) -> dict[str, list]:
+    """The generated functions (and C parts, ``codegen.CSource``) by library."""
     ocp = build_ocp(OcpStructure.from_settings(settings))
     tick, cold = settings.qp_max_iter_tick, settings.qp_max_iter
-    hard, soft = STEP_BUILDERS[settings.qp_solver]
+    hard, soft = STEP_BUILDERS[settings.hard_qp_solver]
+
+    def parts(built) -> list:  # the condensed step is several parts of its library
+        return list(built) if isinstance(built, list) else [built]
+
     return {
-        TICK_LIBRARY: [hard(ocp, settings, HARD, max_iter=tick),
+        TICK_LIBRARY: [*parts(hard(ocp, settings, HARD, max_iter=tick)),
                        soft(ocp, settings, SOFT, max_iter=tick)],
-        COLD_LIBRARY: [hard(ocp, settings, HARD_COLD, max_iter=cold),
+        COLD_LIBRARY: [*parts(hard(ocp, settings, HARD_COLD, max_iter=cold)),
                        soft(ocp, settings, SOFT_COLD, max_iter=cold)],
     }
 
@@ -187,9 +191,9 @@ def _functions(settings: MpcSettings) -> dict[str, list[ca.Function]]:
 def build_description(settings: MpcSettings) -> tuple[dict, tuple[str, ...], tuple[str, ...]]:
     """``(cache description, compiler flags, link inputs)`` of the MPC's libraries."""
     description = {**asdict(OcpStructure.from_settings(settings)),
-                   "qp_solver": settings.qp_solver}
+                   "qp_solver": settings.hard_qp_solver}
     flags, link = tuple(settings.compile_flags), ()
-    if settings.qp_solver == "daqp":
+    if settings.hard_qp_solver == "daqp":
         include, link = daqp_build_args()
         flags += include
     return description, flags, link
@@ -275,7 +279,9 @@ class MpcSolver:
                 "kneeaan.mpc: no C compiler found ($CC, cc, gcc, clang); using the "
                 "interpreted casadi solver, about 100x slower than the compiled one and "
                 "not fit for a 500 Hz loop", RuntimeWarning, stacklevel=2)
-            engine = _InterpretedEngine({f.name(): f for group in functions.values()
+            # the condensed step is C glue: interpreted, the sparse step stands in for it
+            interpreted = _functions(settings.model_copy(update={"qp_solver": "qrqp"}))
+            engine = _InterpretedEngine({f.name(): f for group in interpreted.values()
                                          for f in group})
             return cls(settings, params, engine)
         compiled, paths = built
