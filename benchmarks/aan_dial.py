@@ -14,10 +14,14 @@ Usage::
         [--seeds 1,2,3,4] [--duration 12] [--skip 4] [--workers 2] [--json]
         [--tracking-decades D] [--torque-reference zero|gravity|need] [--no-human-torque]
 
-``--transparent`` instead measures the virtual people alone (issue 13, item 6): the robot
-tracks the reference (PD + gravity compensation) until the first assisted phase (EA:
-extension from 0 s, FA: flexion from 2 s) and is transparent in it (gravity compensation
-only); printed: median θ − θr over that phase, max |θ̇| and the range of θ.
+``--draw N`` adds N subjects drawn around ``--subjects`` as ``kneeaan study --draw`` does
+(``--draw-seed``).
+
+``--transparent`` instead measures the virtual people alone (issue 13, item 6): in every
+assisted phase (EA: extension, FA: flexion) the robot is transparent (gravity compensation
+of leg and exoskeleton only), in the other phase it tracks the reference (PD + gravity
+compensation); printed over ``--duration`` s from ``--skip`` s: median θ − θr over the
+assisted phases (mean and range over the seeds), max |θ̇| and the range of θ.
 
 The last three override the preset (the candidates of docs/control.md, "The compliance
 dial").
@@ -41,46 +45,71 @@ from kneeaan.hardware.sim import (  # noqa: E402
     SimulatorSettings,
     load_virtual_subject,
 )
+from kneeaan.study import draw_subjects  # noqa: E402
 from kneeaan.trajectory import SinusoidReference  # noqa: E402
 
 
-def transparent(subjects: list[str], seed: int) -> None:
-    """The first assisted phase of each subject with a transparent robot (see above)."""
+def transparent_run(subject, condition: str, seed: int, duration_s: float = 12.0,
+                    skip_s: float = 4.0) -> dict:
+    """One run of ``subject`` in ``condition`` (EA or FA) with a robot that is transparent
+    in the assisted phases and tracks in the others (see the module's docstring)."""
     ref = SinusoidReference()
     dt = 0.002
-    print("| subject | cond | median θ−θr (rad) | max θ̇ (rad/s) | θ range (rad) |")
+    tau_g = (PAPER_EXO + subject.limb_params()).gravity_torque
+    direction = 1.0 if condition == "EA" else -1.0
+    backend = SimBackend(SimulatorSettings(), subject, condition, seed=seed)
+    backend.open()
+    err, speed, theta = [], [], []
+    for _ in range(int(round(duration_s / dt))):
+        fb = backend.actuator.read()
+        backend.emg.read()
+        th_r, thd_r = float(ref.theta(fb.t_s)), float(ref.theta_dot(fb.t_s))
+        tau = tau_g * np.sin(fb.theta)
+        assisted = direction * thd_r > 0
+        if not assisted:
+            tau += 60.0 * (th_r - fb.theta) + 5.0 * (thd_r - fb.theta_dot)
+        if fb.t_s >= skip_s:
+            speed.append(abs(fb.theta_dot))
+            theta.append(fb.theta)
+            if assisted:
+                err.append(fb.theta - th_r)
+        backend.actuator.command_torque(tau)
+        backend.show_reference(th_r, thd_r)
+        backend.advance(dt)
+    backend.close()
+    return {"subject": subject.name, "condition": condition, "seed": seed,
+            "median_error_rad": float(np.median(err)), "max_abs_theta_dot": max(speed),
+            "theta_min": min(theta), "theta_max": max(theta)}
+
+
+def transparent(subjects: list, seeds: list[int], workers: int, as_json: bool) -> None:
+    """The virtual people alone, over seeds (see the module's docstring)."""
+    runs = [(s, c, seed) for s in subjects for c in ("EA", "FA") for seed in seeds]
+    with ProcessPoolExecutor(workers) as pool:
+        rows = list(pool.map(transparent_run, *(list(column) for column in zip(*runs,
+                                                                                 strict=True))))
+    if as_json:
+        print(json.dumps(rows))
+        return
+    print(f"transparent robot in the assisted phase, seeds {seeds}")
+    print("| subject | cond | median θ−θr (rad), mean [min, max] over seeds | max |θ̇| (rad/s) "
+          "| θ range (rad) |")
     print("|---|---|---|---|---|")
-    for name in subjects:
-        subject = load_virtual_subject(name)
-        tau_g = (PAPER_EXO + subject.limb_params()).gravity_torque
-        for cond, (t0, t1) in (("EA", (0.0, 2.0)), ("FA", (2.0, 4.0))):
-            backend = SimBackend(SimulatorSettings(), subject, cond, seed=seed)
-            backend.open()
-            err, speed, theta = [], [], []
-            for _ in range(int(round(t1 / dt))):
-                fb = backend.actuator.read()
-                backend.emg.read()
-                th_r, thd_r = float(ref.theta(fb.t_s)), float(ref.theta_dot(fb.t_s))
-                tau = tau_g * np.sin(fb.theta)
-                if fb.t_s < t0:
-                    tau += 60.0 * (th_r - fb.theta) + 5.0 * (thd_r - fb.theta_dot)
-                else:
-                    err.append(fb.theta - th_r)
-                    speed.append(abs(fb.theta_dot))
-                    theta.append(fb.theta)
-                backend.actuator.command_torque(tau)
-                backend.show_reference(th_r, thd_r)
-                backend.advance(dt)
-            backend.close()
-            print(f"| {name} | {cond} | {np.median(err):+.3f} | {max(speed):.2f} | "
-                  f"[{min(theta):.2f}, {max(theta):.2f}] |")
+    for subject in subjects:
+        for cond in ("EA", "FA"):
+            sel = [r for r in rows if (r["subject"], r["condition"]) == (subject.name, cond)]
+            med = np.array([r["median_error_rad"] for r in sel])
+            print(f"| {subject.name} | {cond} | {med.mean():+.3f} [{med.min():+.3f}, "
+                  f"{med.max():+.3f}] | {max(r['max_abs_theta_dot'] for r in sel):.2f} | "
+                  f"[{min(r['theta_min'] for r in sel):.2f}, "
+                  f"{max(r['theta_max'] for r in sel):.2f}] |")
 
 
 def _one(job: tuple) -> dict:
     preset, subject, cond, name, value, seed, duration, skip, fields = job
-    point = measure(load_virtual_subject(subject), cond, preset=preset, seed=seed,
+    point = measure(subject, cond, preset=preset, seed=seed,
                     duration_s=duration, skip_s=skip, **{name: value}, **fields)
-    return {"preset": preset, "subject": subject, **point.as_dict()}
+    return {"preset": preset, "subject": subject.name, **point.as_dict()}
 
 
 def main() -> None:
@@ -99,10 +128,16 @@ def main() -> None:
     parser.add_argument("--torque-reference", default=None, choices=("zero", "gravity", "need"))
     parser.add_argument("--no-human-torque", action="store_true",
                         help="human_torque_in_model = false (τ̂h for the FLA only)")
+    parser.add_argument("--draw", type=int, default=0,
+                        help="add N subjects drawn around --subjects (kneeaan study --draw)")
+    parser.add_argument("--draw-seed", type=int, default=1)
     parser.add_argument("--transparent", action="store_true")
     args = parser.parse_args()
+    base = [load_virtual_subject(name) for name in args.subjects.split(",")]
+    subjects = base + draw_subjects(base, args.draw, args.draw_seed)
+    seeds = [int(s) for s in args.seeds.split(",")]
     if args.transparent:
-        transparent(args.subjects.split(","), int(args.seeds.split(",")[0]))
+        transparent(subjects, seeds, args.workers, args.json)
         return
     fields: dict = {}
     if args.tracking_decades is not None:
@@ -112,23 +147,23 @@ def main() -> None:
     if args.no_human_torque:
         fields["human_torque_in_model"] = False
     values = [float(v) for v in args.values.split(",")]
-    seeds = [int(s) for s in args.seeds.split(",")]
     jobs = [(preset, subject, cond, args.sweep, value, seed, args.duration, args.skip, fields)
-            for preset in args.presets.split(",") for subject in args.subjects.split(",")
+            for preset in args.presets.split(",") for subject in subjects
             for cond in args.conditions.split(",") for value in values for seed in seeds]
     with ProcessPoolExecutor(args.workers) as pool:
         rows = list(pool.map(_one, jobs))
     if args.json:
         print(json.dumps(rows))
         return
-    print(f"{args.sweep} dial, subjects {args.subjects}, seeds {args.seeds}, "
+    names = [subject.name for subject in subjects]
+    print(f"{args.sweep} dial, subjects {','.join(names)}, seeds {args.seeds}, "
           f"{args.duration:g} s runs, metrics from {args.skip:g} s; overrides {fields or 'none'}")
     print("| preset | subject | cond | " + args.sweep + " | mean m | median θ−θr (rad) | spread "
           "| mean τe (N·m) | braking (J) | human work (J) | human +work (J) | braking share "
           "| R_h | max θ̇ |")
     print("|---" * 14 + "|")
     for preset in args.presets.split(","):
-        for subject in args.subjects.split(","):
+        for subject in names:
             for cond in args.conditions.split(","):
                 errors = []
                 for value in values:

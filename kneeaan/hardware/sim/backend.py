@@ -117,7 +117,7 @@ class SimBackend:
             self._muscles = MuscleModel(subject.muscles, dt)
             self._behaviour = Behaviour(
                 subject.behaviour, dt, np.random.default_rng(behaviour_seed),
-                tuple(self._state.tolist()),
+                tuple(self._state.tolist()), self.plant_params.inertia,
             )
             self.emg_gains_mv = emg_gains_mv(subject)
             self._emg_drift = SlowFluctuation(

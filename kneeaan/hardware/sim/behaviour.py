@@ -51,9 +51,15 @@ class _DelayLine:
         return float(row[0]), float(row[1])
 
 
+#: Time constant with which the person's estimate of the reference's acceleration follows the
+#: seen velocity's change, s (motion perception of acceleration is sluggish and smoothed).
+_ACCELERATION_TIME_CONSTANT_S = 0.05
+
+
 def _gate(x: float) -> float:
     """Smooth one-sided engagement in [0, 1): ``max(0, tanh(x))``."""
     return max(0.0, math.tanh(x))
+
 
 
 class Behaviour:
@@ -62,13 +68,16 @@ class Behaviour:
     Parameters
     ----------
     params : BehaviourParams
-        Reaction times, strengths, ramps.
+        Reaction times, strengths, ramps, the assisting person's tracking.
     dt_s : float
         Tick length, s.
     rng : numpy.random.Generator
         Source of the effort's slow fluctuation.
     initial_state : tuple of float
         Joint (θ rad, θ̇ rad/s) at the start, what the person feels before anything moves.
+    moved_inertia : float
+        Inertia the person moves (their shank–foot with the exoskeleton's), kg·m²: an
+        assisting person's feedback gains are tuned to it.
     """
 
     def __init__(
@@ -77,6 +86,7 @@ class Behaviour:
         dt_s: float,
         rng: np.random.Generator,
         initial_state: tuple[float, float],
+        moved_inertia: float,
     ) -> None:
         self.params = params
         self._dt = dt_s
@@ -85,47 +95,79 @@ class Behaviour:
         self._variability = SlowFluctuation(params.variability_time_constant_s, dt_s, rng)
         peak = max(params.assist_peak_torque_nm, params.resist_peak_torque_nm)
         self._max_step_nm = peak / params.rise_time_s * dt_s
+        omega = 2.0 * math.pi * params.tracking_frequency_hz
+        self._stiffness = moved_inertia * omega**2
+        self._damping = 2.0 * params.tracking_damping_ratio * moved_inertia * omega
+        self._accel_alpha = -math.expm1(-dt_s / _ACCELERATION_TIME_CONSTANT_S)
+        self._theta_dot_ref_seen_last = math.nan
+        self._theta_ddot_ref_seen = 0.0
+        self._effort_nm = 0.0
         self.intended_torque_nm = 0.0
 
     def see(self, theta_ref: float, theta_dot_ref: float) -> None:
         """The reference the monitor shows this tick, rad and rad/s."""
         self._seen.push(theta_ref, theta_dot_ref)
+        seen_velocity = self._seen.delayed()[1]
+        if math.isfinite(seen_velocity) and math.isfinite(self._theta_dot_ref_seen_last):
+            accel = (seen_velocity - self._theta_dot_ref_seen_last) / self._dt
+            self._theta_ddot_ref_seen += self._accel_alpha * (accel - self._theta_ddot_ref_seen)
+        self._theta_dot_ref_seen_last = seen_velocity
 
     def feel(self, theta: float, theta_dot: float) -> None:
         """The leg's true motion this tick, rad and rad/s."""
         self._felt.push(theta, theta_dot)
 
+    def _assist_torque(self, direction: int) -> float:
+        """An assisting person's torque: they move the leg along their anticipation of the
+        seen reference, in the assisted phase, with an effort bias in the assisted
+        direction (see the module's docstring)."""
+        p = self.params
+        theta_ref_seen, theta_dot_ref_seen = self._seen.delayed()
+        if not (math.isfinite(theta_ref_seen) and math.isfinite(theta_dot_ref_seen)):
+            return 0.0
+        # Visual prediction: the reference seen reaction_time_s ago, carried forward over the
+        # reaction time and the anticipation.
+        h = p.reaction_time_s + p.anticipation_s
+        accel = self._theta_ddot_ref_seen
+        theta_target = theta_ref_seen + theta_dot_ref_seen * h + 0.5 * accel * h * h
+        theta_dot_target = theta_dot_ref_seen + accel * h
+        engagement = _gate(direction * theta_dot_target / p.velocity_scale_rad_s)
+        if engagement == 0.0:
+            return 0.0
+        # Proprioception carried forward over the sensorimotor loop (a forward model).
+        theta_felt, theta_dot_felt = self._felt.delayed()
+        theta_now = theta_felt + theta_dot_felt * p.prediction_horizon_s
+        strength = 1.0 if direction > 0 else p.flexion_strength_ratio
+        limit = p.assist_peak_torque_nm * strength
+        error = theta_target - theta_now
+        rate = limit / (p.effort_error_scale_rad * p.effort_time_constant_s)
+        self._effort_nm = min(limit, max(-limit, self._effort_nm + rate * error * self._dt))
+        bias = direction * p.assist_bias_fraction * limit
+        torque = (bias + self._effort_nm + self._stiffness * error
+                  + self._damping * (theta_dot_target - theta_dot_felt))
+        return engagement * min(limit, max(-limit, torque))
+
     def _target_torque(self, condition: str) -> float:
         kind, direction = _CONDITION_EFFORT[condition]
         if kind == "relaxed":
             return 0.0
-        p = self.params
-        theta_ref_seen, theta_dot_ref_seen = self._seen.delayed()
-        theta_felt, theta_dot_felt = self._felt.delayed()
-        seen = math.isfinite(theta_ref_seen) and math.isfinite(theta_dot_ref_seen)
         if kind == "assist":
-            if not seen:
-                return 0.0
-            # Where the person expects the reference to be now (compensating their delay).
-            theta_expected = theta_ref_seen + theta_dot_ref_seen * p.reaction_time_s
-            desired_velocity = theta_dot_ref_seen + p.position_gain_per_s * (
-                theta_expected - theta_felt
-            )
-            engagement = _gate(direction * desired_velocity / p.velocity_scale_rad_s)
-            return direction * p.assist_peak_torque_nm * engagement
-        seen_motion = direction * theta_dot_ref_seen if seen else 0.0
+            return self._assist_torque(direction)
+        p = self.params
+        theta_dot_ref_seen = self._seen.delayed()[1]
+        theta_dot_felt = self._felt.delayed()[1]
+        seen_motion = direction * theta_dot_ref_seen if math.isfinite(theta_dot_ref_seen) else 0.0
         engagement = max(
             _gate(seen_motion / p.velocity_scale_rad_s),
             _gate(direction * theta_dot_felt / p.velocity_scale_rad_s),
         )
-        return -direction * p.resist_peak_torque_nm * engagement
+        strength = p.flexion_strength_ratio if direction > 0 else 1.0
+        return -direction * p.resist_peak_torque_nm * strength * engagement
 
     def step(self, condition: str) -> float:
         """Update the intention for this tick; returns the intended net torque, N·m."""
         variability = float(self._variability.step()[0])
         target = self._target_torque(condition)
-        if target < 0:
-            target *= self.params.flexion_strength_ratio
         target *= max(0.0, 1.0 + self.params.effort_variability * variability)
         change = min(self._max_step_nm, max(-self._max_step_nm, target - self.intended_torque_nm))
         self.intended_torque_nm += change

@@ -98,7 +98,7 @@ class MuscleParams(FrozenModel):
     flexor_max_torque_nm: float = Field(32.0, gt=0)
     co_contraction: float = Field(0.15, ge=0, lt=1)
     rest_activation: float = Field(0.01, ge=0, lt=0.2)
-    force_velocity_gain: float = Field(0.25, ge=0, lt=1)
+    force_velocity_gain: float = Field(0.5, ge=0, lt=1)
     force_velocity_scale_rad_s: float = Field(1.0, gt=0)
     emg_amplitude_variability: float = Field(0.2, ge=0, le=0.5)
     emg_variability_time_constant_s: float = Field(1.5, gt=0)
@@ -122,9 +122,18 @@ class BehaviourParams(FrozenModel):
         Time to ramp from zero to the peak torque (rate limit), s.
     velocity_scale_rad_s : float
         Velocity (seen or felt) at which the effort reaches 76 % (tanh(1)) of its peak.
-    position_gain_per_s : float
-        How strongly an assisting person corrects the leg toward where the reference is,
-        1/s (desired velocity = seen velocity + gain × position error).
+    anticipation_s : float
+        How far ahead of the reference an assisting person aims, beyond making up for their
+        reaction time, s (visual prediction of a repeated movement).
+    assist_bias_fraction : float
+        An assisting person's effort in the assisted direction over what tracking their
+        aim needs, as a fraction of ``assist_peak_torque_nm``, 1.
+    prediction_horizon_s : float
+        How far an assisting person carries the felt motion forward to judge where the leg
+        is when their torque acts (felt delay + electromechanical delay), s.
+    tracking_frequency_hz, tracking_damping_ratio : float
+        Natural frequency (Hz) and damping ratio (1) of an assisting person's delayed
+        position / velocity feedback on the leg they move (gains scaled to its inertia).
     effort_variability : float
         Relative RMS of a slow random fluctuation of the effort (people are not constant).
     variability_time_constant_s : float
@@ -138,7 +147,13 @@ class BehaviourParams(FrozenModel):
     flexion_strength_ratio: float = Field(0.65, gt=0, le=1.5)
     rise_time_s: float = Field(0.25, gt=0)
     velocity_scale_rad_s: float = Field(0.25, gt=0)
-    position_gain_per_s: float = Field(2.0, ge=0)
+    anticipation_s: float = Field(0.1, ge=0.0, le=0.5)
+    assist_bias_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    effort_error_scale_rad: float = Field(0.1, gt=0.0)
+    effort_time_constant_s: float = Field(2.0, gt=0.0)
+    prediction_horizon_s: float = Field(0.1, ge=0.0, le=0.3)
+    tracking_frequency_hz: float = Field(1.0, gt=0.0, le=5.0)
+    tracking_damping_ratio: float = Field(0.7, gt=0.0, le=3.0)
     effort_variability: float = Field(0.1, ge=0, le=0.5)
     variability_time_constant_s: float = Field(1.0, gt=0)
 
