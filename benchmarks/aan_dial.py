@@ -20,8 +20,8 @@ Usage::
 ``--transparent`` instead measures the virtual people alone (issue 13, item 6): in every
 assisted phase (EA: extension, FA: flexion) the robot is transparent (gravity compensation
 of leg and exoskeleton only), in the other phase it tracks the reference (PD + gravity
-compensation); printed over ``--duration`` s from ``--skip`` s: median θ − θr over the
-assisted phases (mean and range over the seeds), max |θ̇| and the range of θ.
+compensation); printed over the assisted phases of ``--duration`` s from ``--skip`` s:
+median θ − θr (mean and range over the seeds), max |θ̇| and the range of θ.
 
 The last three override the preset (the candidates of docs/control.md, "The compliance
 dial").
@@ -38,48 +38,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from kneeaan.dial import YIELD_SIGN, distinguishable_levels, measure  # noqa: E402
-from kneeaan.hardware.sim import (  # noqa: E402
-    PAPER_EXO,
-    SimBackend,
-    SimulatorSettings,
-    load_virtual_subject,
+from kneeaan.dial import (  # noqa: E402
+    YIELD_SIGN,
+    distinguishable_levels,
+    measure,
+    transparent_run,
 )
+from kneeaan.hardware.sim import load_virtual_subject  # noqa: E402
 from kneeaan.study import draw_subjects  # noqa: E402
-from kneeaan.trajectory import SinusoidReference  # noqa: E402
-
-
-def transparent_run(subject, condition: str, seed: int, duration_s: float = 12.0,
-                    skip_s: float = 4.0) -> dict:
-    """One run of ``subject`` in ``condition`` (EA or FA) with a robot that is transparent
-    in the assisted phases and tracks in the others (see the module's docstring)."""
-    ref = SinusoidReference()
-    dt = 0.002
-    tau_g = (PAPER_EXO + subject.limb_params()).gravity_torque
-    direction = 1.0 if condition == "EA" else -1.0
-    backend = SimBackend(SimulatorSettings(), subject, condition, seed=seed)
-    backend.open()
-    err, speed, theta = [], [], []
-    for _ in range(int(round(duration_s / dt))):
-        fb = backend.actuator.read()
-        backend.emg.read()
-        th_r, thd_r = float(ref.theta(fb.t_s)), float(ref.theta_dot(fb.t_s))
-        tau = tau_g * np.sin(fb.theta)
-        assisted = direction * thd_r > 0
-        if not assisted:
-            tau += 60.0 * (th_r - fb.theta) + 5.0 * (thd_r - fb.theta_dot)
-        if fb.t_s >= skip_s:
-            speed.append(abs(fb.theta_dot))
-            theta.append(fb.theta)
-            if assisted:
-                err.append(fb.theta - th_r)
-        backend.actuator.command_torque(tau)
-        backend.show_reference(th_r, thd_r)
-        backend.advance(dt)
-    backend.close()
-    return {"subject": subject.name, "condition": condition, "seed": seed,
-            "median_error_rad": float(np.median(err)), "max_abs_theta_dot": max(speed),
-            "theta_min": min(theta), "theta_max": max(theta)}
 
 
 def transparent(subjects: list, seeds: list[int], workers: int, as_json: bool) -> None:

@@ -20,6 +20,7 @@ from kneeaan.emg import EnvelopeSettings, causal_delay
 from kneeaan.hardware.sim import PAPER_EXO, SimBackend, SimulatorSettings
 from kneeaan.hte import HteModel
 from kneeaan.report.metrics import phase_masks, phase_metrics, tick_period
+from kneeaan.trajectory import SinusoidReference
 
 #: The phase each condition is judged in: the assisted / resisted one; R over the whole cycle.
 CONDITION_PHASE = {"R": None, "EA": "extension", "ER": "extension", "FA": "flexion",
@@ -175,3 +176,45 @@ def distinguishable_levels(samples) -> int:
         elif float(values.min()) > top:
             levels, top = levels + 1, float(values.max())
     return levels
+
+
+def transparent_run(subject, condition: str, seed: int, duration_s: float = 12.0,
+                    skip_s: float = 4.0) -> dict:
+    """The virtual person alone (issue 13, item 6): ``subject`` in ``condition`` (EA or FA)
+    with a robot that is transparent in every assisted phase (gravity compensation of leg
+    and exoskeleton only) and tracks the reference in the other (PD + gravity
+    compensation), unpaced.
+
+    Returns
+    -------
+    dict
+        Over the assisted phases after ``skip_s`` (the person's own movement):
+        ``median_error_rad`` (θ − θr, rad), ``max_abs_theta_dot`` (rad/s), ``theta_min``,
+        ``theta_max`` (rad); with ``subject``, ``condition`` and ``seed``.
+    """
+    ref = SinusoidReference()
+    dt = 0.002
+    tau_g = (PAPER_EXO + subject.limb_params()).gravity_torque
+    direction = 1.0 if condition == "EA" else -1.0
+    backend = SimBackend(SimulatorSettings(), subject, condition, seed=seed)
+    backend.open()
+    err, speed, theta = [], [], []
+    for _ in range(int(round(duration_s / dt))):
+        fb = backend.actuator.read()
+        backend.emg.read()
+        th_r, thd_r = float(ref.theta(fb.t_s)), float(ref.theta_dot(fb.t_s))
+        tau = tau_g * np.sin(fb.theta)
+        assisted = direction * thd_r > 0
+        if not assisted:
+            tau += 60.0 * (th_r - fb.theta) + 5.0 * (thd_r - fb.theta_dot)
+        if fb.t_s >= skip_s and assisted:
+            speed.append(abs(fb.theta_dot))
+            theta.append(fb.theta)
+            err.append(fb.theta - th_r)
+        backend.actuator.command_torque(tau)
+        backend.show_reference(th_r, thd_r)
+        backend.advance(dt)
+    backend.close()
+    return {"subject": subject.name, "condition": condition, "seed": seed,
+            "median_error_rad": float(np.median(err)), "max_abs_theta_dot": max(speed),
+            "theta_min": min(theta), "theta_max": max(theta)}

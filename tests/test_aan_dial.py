@@ -1,6 +1,6 @@
 """The compliance dial (issue 13): the tracking-weight mapping, the torque references, the work
-metrics and, in closed loop on paper-S1, pS as a dial, passive staying passive and the
-leg never dropping."""
+metrics, the virtual person who assists like a person (item 6) and, in closed loop on
+paper-S1, pS as a dial, passive staying passive and the leg never dropping."""
 
 import math
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from kneeaan.control.law import LawConfig
-from kneeaan.dial import YIELD_SIGN, distinguishable_levels, measure
+from kneeaan.dial import YIELD_SIGN, distinguishable_levels, measure, transparent_run
 from kneeaan.hardware.sim import load_virtual_subject
 from kneeaan.mpc.ocp import CONSTANTS, OcpStructure, build_ocp, param_layout, tracking_factor
 from kneeaan.report.metrics import work_terms
@@ -127,3 +127,16 @@ def test_passive_stays_passive_for_every_pa_and_ps(preset):
         p = measure(S1, "R", preset=preset, p_a=p_a, p_s=p_s, seed=2,
                     duration_s=DURATION_S, skip_s=SKIP_S)
         assert p.median_abs_error_rad <= 0.03 and p.rms_error_rad <= 0.05, (p_a, p_s, p)
+
+
+@pytest.mark.parametrize("name", ["paper-S1", "paper-S2"])
+@pytest.mark.parametrize("cond", ["EA", "FA"])
+def test_an_assisting_person_moves_a_yielding_robots_leg_ahead_at_a_human_speed(name, cond):
+    """Item 6: with the robot transparent in the assisted phase the person takes the leg
+    ahead of the reference, regulating their own movement: no run into the end stops (the
+    person who only pushed reached them at 4.7–6.6 rad/s)."""
+    run = transparent_run(load_virtual_subject(name), cond, seed=3)
+    ahead = YIELD_SIGN[cond] * run["median_error_rad"]
+    assert 0.01 < ahead < 0.15, run
+    assert run["max_abs_theta_dot"] < 3.0, run
+    assert 0.0 < run["theta_min"] and run["theta_max"] < 1.5, run

@@ -81,7 +81,14 @@ def test_each_condition_pushes_in_its_phase(condition, phase, sign):
     steady = recs["t"] > 1.0
     pushing = sign * tau[in_phase & steady]
     assert np.mean(pushing) > 3.0
-    assert 5.0 < np.max(pushing) < 25.0, "peak human torque of the paper's size"
+    # of the paper's size; an assisting person (who regulates their own movement, and whose
+    # shortening muscles lose torque) reaches at least 40 % of their assist capacity
+    behaviour = load_virtual_subject("paper-S3").behaviour
+    floor = 5.0
+    if condition.endswith("A"):
+        strength = behaviour.flexion_strength_ratio if sign < 0 else 1.0
+        floor = 0.4 * behaviour.assist_peak_torque_nm * strength
+    assert floor < np.max(pushing) < 25.0, (np.max(pushing), floor)
     assert np.mean(np.abs(tau[~in_phase & steady])) < 0.35 * np.mean(pushing)
 
 

@@ -4,15 +4,30 @@ The person is reactive, not a torque script: they see the reference on the monit
 visual reaction time and feel the leg's motion with a proprioceptive delay.
 
 - ``R``: relaxed (no intended torque).
-- ``EA`` / ``FA``: assisting in the extension / flexion phase: pushing the leg toward where
-  the reference goes (the seen reference velocity, corrected toward where they predict the
-  reference is now), as far as it moves in the assisted direction.
+- ``EA`` / ``FA``: assisting in the extension / flexion phase: moving the leg themselves
+  along their *aim*, the seen reference carried forward (second order) over their reaction
+  time and an anticipation ``anticipation_s`` (visual prediction of a repeated movement).
+  Their torque is, engaged while the aim moves in the assisted direction,
+
+  ``bias + effort + K·(θ_aim − θ̂) + D·(θ̇_aim − θ̇_felt)``
+
+  with θ̂ the felt angle carried forward over ``prediction_horizon_s`` (a forward model
+  making up for the felt and electromechanical delays), K, D the gains of a second-order
+  loop of ``tracking_frequency_hz`` and ``tracking_damping_ratio`` on the inertia they move,
+  ``bias`` a constant effort in the assisted direction (``assist_bias_fraction`` of their
+  peak) and ``effort`` what they learn to add while the leg lags their aim (it rises at
+  their peak per ``effort_time_constant_s`` while the leg is ``effort_error_scale_rad``
+  behind, falls while it is ahead, and is remembered from one assisted phase to the next).
+  Everything is limited to their peak (× the strength ratio in flexion), in both
+  directions: the person brakes their own leg too. A robot that holds the leg meets a
+  person who pushes up to their peak; a robot that yields meets one who moves the leg just
+  ahead of the reference at a human speed.
 - ``ER`` / ``FR``: resisting in the extension / flexion phase: pushing against the motion,
   engaged while they see the reference move in that direction or feel the leg move so.
 
-Flexion efforts are scaled by the flexion:extension strength ratio. The effort is shaped
-smoothly (``tanh`` of the velocity driving it), fluctuates slowly (people are not
-constant), is limited in strength and ramps at a finite rate.
+Flexion efforts are scaled by the flexion:extension strength ratio. The engagement is
+shaped smoothly (``tanh`` of the velocity driving it); the effort fluctuates slowly
+(people are not constant), is limited in strength and ramps at a finite rate.
 """
 
 from __future__ import annotations
@@ -118,9 +133,7 @@ class Behaviour:
         self._felt.push(theta, theta_dot)
 
     def _assist_torque(self, direction: int) -> float:
-        """An assisting person's torque: they move the leg along their anticipation of the
-        seen reference, in the assisted phase, with an effort bias in the assisted
-        direction (see the module's docstring)."""
+        """An assisting person's torque, N·m (see the module's docstring)."""
         p = self.params
         theta_ref_seen, theta_dot_ref_seen = self._seen.delayed()
         if not (math.isfinite(theta_ref_seen) and math.isfinite(theta_dot_ref_seen)):
@@ -140,7 +153,7 @@ class Behaviour:
         strength = 1.0 if direction > 0 else p.flexion_strength_ratio
         limit = p.assist_peak_torque_nm * strength
         error = theta_target - theta_now
-        rate = limit / (p.effort_error_scale_rad * p.effort_time_constant_s)
+        rate = limit / (p.effort_error_scale_rad * p.effort_time_constant_s)  # N·m/(rad·s)
         self._effort_nm = min(limit, max(-limit, self._effort_nm + rate * error * self._dt))
         bias = direction * p.assist_bias_fraction * limit
         torque = (bias + self._effort_nm + self._stiffness * error

@@ -114,7 +114,8 @@ class BehaviourParams(FrozenModel):
     proprioceptive_delay_s : float
         Delay with which the person feels the leg's motion, s.
     assist_peak_torque_nm, resist_peak_torque_nm : float
-        Extension torque the person aims for when assisting / resisting, N·m.
+        Largest extension torque the person brings when assisting / resisting, N·m (an
+        assisting person's torque is limited to it in both directions).
     flexion_strength_ratio : float
         Flexion efforts are this fraction of extension efforts (the hamstring:quadriceps
         strength ratio, ~0.5–0.8), 1.
@@ -126,8 +127,12 @@ class BehaviourParams(FrozenModel):
         How far ahead of the reference an assisting person aims, beyond making up for their
         reaction time, s (visual prediction of a repeated movement).
     assist_bias_fraction : float
-        An assisting person's effort in the assisted direction over what tracking their
-        aim needs, as a fraction of ``assist_peak_torque_nm``, 1.
+        An assisting person's constant effort in the assisted direction over what tracking
+        their aim needs, as a fraction of ``assist_peak_torque_nm``, 1.
+    effort_error_scale_rad, effort_time_constant_s : float
+        The effort an assisting person learns to add rises by their peak torque per
+        ``effort_time_constant_s`` (s) while the leg is ``effort_error_scale_rad`` (rad)
+        behind their aim (proportionally; it falls while the leg is ahead).
     prediction_horizon_s : float
         How far an assisting person carries the felt motion forward to judge where the leg
         is when their torque acts (felt delay + electromechanical delay), s.
@@ -148,7 +153,7 @@ class BehaviourParams(FrozenModel):
     rise_time_s: float = Field(0.25, gt=0)
     velocity_scale_rad_s: float = Field(0.25, gt=0)
     anticipation_s: float = Field(0.1, ge=0.0, le=0.5)
-    assist_bias_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    assist_bias_fraction: float = Field(0.6, ge=0.0, le=1.0)
     effort_error_scale_rad: float = Field(0.1, gt=0.0)
     effort_time_constant_s: float = Field(2.0, gt=0.0)
     prediction_horizon_s: float = Field(0.1, ge=0.0, le=0.3)
