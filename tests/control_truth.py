@@ -50,7 +50,10 @@ def assert_hte_calibration_recovers_truth(values: dict, fit: dict,
     assert abs(fit["accuracy"] - (1 - fit["nrmse"])) < 1e-12
     assert fit["cv_rmse_nm"] >= fit["rmse_nm"]
     assert set(fit["conditions"]) == set(conditions)
-    assert all(c["tracking_rms_rad"] < 0.0835 for c in fit["conditions"].values())
+    # ER's virtual person, whose stretched hamstrings resist with up to +50 %
+    # (force–velocity, docs/simulator.md), pulls the leg off by ≈ 0.094 rad RMS: 0.1 there
+    rms = {name: c["tracking_rms_rad"] for name, c in fit["conditions"].items()}
+    assert all(value < (0.1 if name == "ER" else 0.0835) for name, value in rms.items()), rms
 
 
 def truth_config(preset: str = "safe", mode: str = "aan", **fields) -> LawConfig:

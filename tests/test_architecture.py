@@ -103,4 +103,4 @@ def test_no_workflow_module_loose_at_the_top():
     ``kneeaan/workflows/`` (issue 14's design note)."""
     top = {p.stem for p in PKG.glob("*.py")}
     assert top <= {"__init__", "__main__", "config", "errors", "units", "limits", "model",
-                   "trajectory", "exercise", "fla", "hte", "dial"}, sorted(top)
+                   "trajectory", "exercise", "fla", "hte"}, sorted(top)

@@ -16,9 +16,9 @@ import tomli_w
 from console import assert_no_traceback, run_kneeaan
 from test_study import TINY
 
-from kneeaan.dial import YIELD_SIGN
 from kneeaan.report.study import build_study_report, dial_verdicts
 from kneeaan.report.sweep import dial_sentence, monotonicity
+from kneeaan.workflows.dial import YIELD_SIGN
 from kneeaan.workflows.study import DIAL_QUANTITIES, dial_numbers
 
 #: test_study's tiny protocol, with FA in the HTE calibration and 6 s EA and FA sessions.

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 
-from kneeaan.dial import distinguishable_levels
+from kneeaan.workflows.dial import distinguishable_levels
 
 __all__ = ["QUANTITY_TEXT", "monotonicity", "dial_sentence"]
 
@@ -69,7 +69,7 @@ def monotonicity(points: list[dict], direction: int | None = None) -> dict:
         ``first``, ``last`` (means), ``steps`` (``from``, ``to``, ``change``,
         ``separated``: True/False/None), ``breaking`` (the steps against the direction),
         ``unresolved`` (the steps within the spread), ``levels`` (distinguishable levels
-        along the direction, :func:`kneeaan.dial.distinguishable_levels`) and
+        along the direction, :func:`kneeaan.workflows.dial.distinguishable_levels`) and
         ``spread_known``.
     """
     out = {"verdict": "incomplete", "moves": None, "first": math.nan, "last": math.nan,

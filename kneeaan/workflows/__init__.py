@@ -15,4 +15,5 @@ report's rendering (``report.build``, ``report.calibration``, ``report.study``).
 - :mod:`.protocol` and :mod:`.runner` — scripted protocols and their guided run;
 - :mod:`.study` and :mod:`.study_state` — the virtual study and its resume state;
 - :mod:`.virtual_subject` — the simulator's virtual subject of a profile.
+- :mod:`.dial` — the compliance dial measured in closed loop (`benchmarks/aan_dial.py`).
 """

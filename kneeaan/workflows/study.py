@@ -698,7 +698,7 @@ DIAL_QUANTITIES = ("yield_error_rad", "r_h", "mean_tau_e_nm", "torque_met_nm",
 
 def _dial_values(condition: str, phase: dict) -> dict[str, float]:
     """The :data:`DIAL_QUANTITIES` of one session's phase summary (NaN where absent)."""
-    from kneeaan.dial import YIELD_SIGN
+    from kneeaan.workflows.dial import YIELD_SIGN
 
     def get(name):
         value = phase.get(name)
