@@ -199,3 +199,14 @@ def test_auto_takes_the_condensed_qp_for_short_horizons_only():
     assert MpcSettings(intervals=DAQP_MAX_INTERVALS + 1).hard_qp_solver == "qrqp"
     assert MpcSettings(intervals=100, qp_solver="daqp").hard_qp_solver == "daqp"
     assert MpcSettings(intervals=20, qp_solver="qrqp").hard_qp_solver == "qrqp"
+
+
+def test_auto_takes_the_sparse_qp_when_casadi_ships_no_daqp(monkeypatch):
+    """A casadi build without DAQP's headers or library: ``auto`` runs qrqp rather than
+    failing to build; an explicit ``daqp`` still says what is missing when built."""
+    import kneeaan.mpc.settings as mpc_settings
+
+    assert mpc_settings.casadi_ships_daqp()  # this machine's casadi carries it
+    monkeypatch.setattr(mpc_settings, "casadi_ships_daqp", lambda: False)
+    assert MpcSettings(intervals=20).hard_qp_solver == "qrqp"
+    assert MpcSettings(intervals=20, qp_solver="daqp").hard_qp_solver == "daqp"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
@@ -13,6 +15,16 @@ TorqueReference = Literal["zero", "gravity", "need"]
 #: condensed step is faster than the sparse one at N = 20 and 3.5× slower at N = 100
 #: (docs/performance.md).
 DAQP_MAX_INTERVALS = 40
+
+
+@functools.cache
+def casadi_ships_daqp() -> bool:
+    """Whether the installed casadi carries DAQP's headers and static library (the
+    condensed step links them); ``auto`` takes the sparse qrqp QP when it does not."""
+    import casadi
+
+    root = Path(casadi.__file__).resolve().parent
+    return (root / "include" / "daqp" / "api.h").is_file() and (root / "libdaqpstat.a").is_file()
 
 
 class MpcSettings(FrozenModel):
@@ -124,7 +136,8 @@ class MpcSettings(FrozenModel):
         resolved by the horizon)."""
         if self.qp_solver != "auto":
             return self.qp_solver
-        return "daqp" if self.intervals <= DAQP_MAX_INTERVALS else "qrqp"
+        short = self.intervals <= DAQP_MAX_INTERVALS
+        return "daqp" if short and casadi_ships_daqp() else "qrqp"
 
     @property
     def dt_s(self) -> float:
