@@ -45,7 +45,11 @@ def assert_hte_calibration_recovers_truth(values: dict, fit: dict,
     delay = causal_delay(EnvelopeSettings(lowpass_hz=fit["envelope_lowpass_hz"]),
                          SIM.timing.emg_rate_hz)
     expected_lead = SUBJECT.muscles.electromechanical_delay_s - delay.total_s
-    assert abs(values["lead_s"] - expected_lead) <= 0.02, (values["lead_s"], expected_lead)
+    # within 35 ms: the person's torque also depends on the joint's velocity (force–velocity,
+    # gain 0.5 since issue 13's regulating person), which the linear envelope model cannot
+    # hold; its lead absorbs part of it (paper-S1, 3 cycles after a 5 s pause: 31 ms early;
+    # without the pauses 17 ms)
+    assert abs(values["lead_s"] - expected_lead) <= 0.035, (values["lead_s"], expected_lead)
     assert PAPER_HTE_RMSE_NM / 2 <= fit["rmse_nm"] <= 2 * PAPER_HTE_RMSE_NM, fit["rmse_nm"]
     assert abs(fit["accuracy"] - (1 - fit["nrmse"])) < 1e-12
     assert fit["cv_rmse_nm"] >= fit["rmse_nm"]
