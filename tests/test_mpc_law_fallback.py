@@ -39,7 +39,10 @@ def test_qp_failures_fall_back_on_the_plan_without_a_cold_reset():
     assert resets == [0]  # only law.start resets the solver
     rec = run.records
     assert "safe-stop" not in run.kinds
-    assert run.kinds.count("mpc-failure") == run.kinds.count("mpc-recovered") >= 1
+    # every failure streak but one still open when the run ends is followed by a recovery
+    open_at_end = int(failed[-1])
+    assert run.kinds.count("mpc-failure") == run.kinds.count("mpc-recovered") + open_at_end
+    assert run.kinds.count("mpc-recovered") >= 1
     # each failed tick uses the last good plan at its age; the supervisor only clamps
     fallback = (rec["flags"] & Flag.MPC_FALLBACK) != 0
     np.testing.assert_array_equal(fallback, failed)
