@@ -60,6 +60,24 @@ def test_run_announces_a_cold_mpc_build_once_and_a_cached_one_never(tmp_path):
     assert "compiling" not in warm.stderr
 
 
+def test_session_without_a_terminal_announces_a_cold_mpc_build(tmp_path):
+    """`kneeaan session` with stderr not a terminal (no live view) prints the notice on a
+    cold cache and nothing on a warm one."""
+    home = tmp_path / "home"
+    env = {"KNEEAAN_CACHE_DIR": str(tmp_path / "cache")}
+    made = run_kneeaan(home, "subject", "new", "S1", "--from-virtual", "paper-S1")
+    assert made.code == 0, made.stderr
+    args = ("session", "--subject", "S1", "--mode", "passive", "--condition", "R",
+            "--duration", "1", "--fast")
+    cold = run_kneeaan(home, *args, env=env, timeout=900)
+    assert cold.code == 0, cold.stderr
+    notices = [line.strip() for line in cold.stderr.splitlines() if "compiling" in line]
+    assert len(notices) == 1, cold.stderr
+    assert re.fullmatch(r"compiling the MPC \(once, ≈ \d+ s\)", notices[0])
+    warm = run_kneeaan(home, *args, env=env)
+    assert warm.code == 0 and "compiling" not in warm.stderr, warm.stderr
+
+
 def _compiling(estimate_s):
     from kneeaan.workflows.session import LiveSnapshot
 

@@ -121,8 +121,12 @@ def session(
 
         with LiveView(stderr_console, title) as view:
             result = run_subject_session(app_state.home, request, on_update=view.update)
-    else:
-        result = run_subject_session(app_state.home, request)
+    else:  # no live view: still say when a first build of the MPC holds up the start
+        from kneeaan.cli.live import CompileNotice
+
+        notice = None if json_out else CompileNotice(
+            lambda line: stderr_console.print(line, highlight=False))
+        result = run_subject_session(app_state.home, request, on_update=notice)
 
     payload = {"log_path": str(result.log_path), "completed": result.completed,
                "end_reason": result.end_reason, "ticks": result.ticks, "rows": result.rows,
