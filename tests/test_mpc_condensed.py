@@ -206,7 +206,7 @@ def test_auto_takes_the_sparse_qp_when_casadi_ships_no_daqp(monkeypatch):
     failing to build; an explicit ``daqp`` still says what is missing when built."""
     import kneeaan.mpc.settings as mpc_settings
 
-    assert mpc_settings.casadi_ships_daqp()  # this machine's casadi carries it
-    monkeypatch.setattr(mpc_settings, "casadi_ships_daqp", lambda: False)
+    assert mpc_settings.casadi_daqp_files() is not None  # this machine's casadi carries it
+    monkeypatch.setattr(mpc_settings, "casadi_daqp_files", lambda: None)
     assert MpcSettings(intervals=20).hard_qp_solver == "qrqp"
     assert MpcSettings(intervals=20, qp_solver="daqp").hard_qp_solver == "daqp"

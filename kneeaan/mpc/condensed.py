@@ -41,6 +41,7 @@ import numpy as np
 from kneeaan.compiled.codegen import CSource
 from kneeaan.errors import SolverError
 from kneeaan.mpc.ocp import G_STAGE, STAGE, Ocp
+from kneeaan.mpc.settings import casadi_daqp_files
 from kneeaan.mpc.sqp import (
     OUTPUT_NAMES,
     hard_linearisation,
@@ -63,11 +64,11 @@ def daqp_build_args() -> tuple[tuple[str, ...], tuple[str, ...]]:
     SolverError
         If this casadi build has no DAQP (use ``qp_solver = "qrqp"``).
     """
-    root = Path(ca.__file__).resolve().parent
-    include, archive = root / "include", root / "libdaqpstat.a"
-    if not (include / "daqp" / "api.h").is_file() or not archive.is_file():
-        raise SolverError(f"casadi {ca.__version__} at {root} ships no DAQP headers or "
-                          "libdaqpstat.a; set the MPC's qp_solver to \"qrqp\"")
+    files = casadi_daqp_files()
+    if files is None:
+        raise SolverError(f"casadi {ca.__version__} at {Path(ca.__file__).parent} ships no "
+                          "DAQP headers or libdaqpstat.a; set the MPC's qp_solver to \"qrqp\"")
+    include, archive = files
     return (f"-I{include}", f"-I{include / 'daqp'}"), (str(archive),)
 
 

@@ -18,13 +18,17 @@ DAQP_MAX_INTERVALS = 40
 
 
 @functools.cache
-def casadi_ships_daqp() -> bool:
-    """Whether the installed casadi carries DAQP's headers and static library (the
-    condensed step links them); ``auto`` takes the sparse qrqp QP when it does not."""
+def casadi_daqp_files() -> tuple[Path, Path] | None:
+    """``(include directory, libdaqpstat.a)`` of the DAQP the installed casadi ships (the
+    condensed step compiles against and links them), None when it ships none: ``auto``
+    then takes the sparse qrqp QP."""
     import casadi
 
     root = Path(casadi.__file__).resolve().parent
-    return (root / "include" / "daqp" / "api.h").is_file() and (root / "libdaqpstat.a").is_file()
+    include, archive = root / "include", root / "libdaqpstat.a"
+    if (include / "daqp" / "api.h").is_file() and archive.is_file():
+        return include, archive
+    return None
 
 
 class MpcSettings(FrozenModel):
@@ -137,7 +141,7 @@ class MpcSettings(FrozenModel):
         if self.qp_solver != "auto":
             return self.qp_solver
         short = self.intervals <= DAQP_MAX_INTERVALS
-        return "daqp" if short and casadi_ships_daqp() else "qrqp"
+        return "daqp" if short and casadi_daqp_files() is not None else "qrqp"
 
     @property
     def dt_s(self) -> float:
