@@ -39,12 +39,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from kneeaan.hardware.sim import load_virtual_subject  # noqa: E402
-from kneeaan.workflows.dial import (  # noqa: E402
-    YIELD_SIGN,
-    distinguishable_levels,
-    measure,
-    transparent_run,
-)
+from kneeaan.report.sweep import distinguishable_levels  # noqa: E402
+from kneeaan.workflows.dial import YIELD_SIGN, measure, transparent_run  # noqa: E402
 from kneeaan.workflows.study import draw_subjects  # noqa: E402
 
 

@@ -12,7 +12,8 @@ from kneeaan.control.law import LawConfig
 from kneeaan.hardware.sim import load_virtual_subject
 from kneeaan.mpc.ocp import CONSTANTS, OcpStructure, build_ocp, param_layout, tracking_factor
 from kneeaan.report.metrics import work_terms
-from kneeaan.workflows.dial import YIELD_SIGN, distinguishable_levels, measure, transparent_run
+from kneeaan.report.sweep import distinguishable_levels
+from kneeaan.workflows.dial import YIELD_SIGN, measure, transparent_run
 
 S1 = load_virtual_subject("paper-S1")
 

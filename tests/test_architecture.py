@@ -56,7 +56,7 @@ def test_hardware_and_control_do_not_import_orchestration():
 #: The pure modules of the report package: arrays in, numbers out (no files, figures or
 #: orchestration). Only these may be imported from below the report (session_summary).
 REPORT_PURE = {"report.metrics", "report.cycles", "report.events", "report.digest",
-               "report.progress"}
+               "report.progress", "report.sweep"}
 
 
 def test_report_pure_modules_stay_pure():

@@ -180,6 +180,14 @@ def work_terms(control: dict[str, np.ndarray], mask: np.ndarray,
     return braking, human
 
 
+def braking_share(braking_work_j: float, human_positive_work_j: float) -> float:
+    """The robot's braking work as a share of the person's positive work, 1 (NaN when the
+    person did no positive work): ``−braking_work_j / human_positive_work_j``, both J."""
+    if not human_positive_work_j > 0:
+        return math.nan
+    return -braking_work_j / human_positive_work_j
+
+
 def phase_metrics(control: dict[str, np.ndarray], mask: np.ndarray,
                   period_s: float | None = None) -> PhaseMetrics:
     """Compute ``PhaseMetrics`` over the samples selected by ``mask`` (``period_s``: the

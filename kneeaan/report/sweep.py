@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import math
 
-from kneeaan.workflows.dial import distinguishable_levels
+import numpy as np
 
-__all__ = ["QUANTITY_TEXT", "monotonicity", "dial_sentence"]
+__all__ = ["QUANTITY_TEXT", "distinguishable_levels", "monotonicity", "dial_sentence"]
 
 #: How the sentence names each dial quantity, and its unit.
 QUANTITY_TEXT = {
@@ -34,6 +34,25 @@ QUANTITY_TEXT = {
 
 VERDICTS = ("monotonic", "within-spread", "wrong-direction", "not-monotonic", "incomplete")
 _MOVES = {1: "rises", -1: "falls"}
+
+
+def distinguishable_levels(samples) -> int:
+    """How many successive dial settings are told apart, rising.
+
+    ``samples[i]`` are the values (e.g. the median error over seeds) at the i-th setting,
+    in dial order. A setting counts as a new level when all its values lie above all the
+    values of the last counted level (their ranges over the seeds are separated, rising).
+    Returns the number of levels (1 when nothing rises; 0 without samples).
+    """
+    levels = 0
+    top = -math.inf
+    for values in samples:
+        values = np.asarray(values, dtype=float)
+        if levels == 0:
+            levels, top = 1, float(values.max())
+        elif float(values.min()) > top:
+            levels, top = levels + 1, float(values.max())
+    return levels
 
 
 def _sign(x: float) -> int:
@@ -69,7 +88,7 @@ def monotonicity(points: list[dict], direction: int | None = None) -> dict:
         ``first``, ``last`` (means), ``steps`` (``from``, ``to``, ``change``,
         ``separated``: True/False/None), ``breaking`` (the steps against the direction),
         ``unresolved`` (the steps within the spread), ``levels`` (distinguishable levels
-        along the direction, :func:`kneeaan.workflows.dial.distinguishable_levels`) and
+        along the direction, :func:`distinguishable_levels`) and
         ``spread_known``.
     """
     out = {"verdict": "incomplete", "moves": None, "first": math.nan, "last": math.nan,

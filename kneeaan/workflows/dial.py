@@ -9,7 +9,6 @@ enveloped EMG has), so what is measured is the controller, not a calibration. Us
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -19,7 +18,7 @@ from kneeaan.control.runner import control_arrays, run_closed_loop
 from kneeaan.emg import EnvelopeSettings, causal_delay
 from kneeaan.hardware.sim import PAPER_EXO, SimBackend, SimulatorSettings
 from kneeaan.hte import HteModel
-from kneeaan.report.metrics import phase_masks, phase_metrics, tick_period
+from kneeaan.report.metrics import braking_share, phase_masks, phase_metrics, tick_period
 from kneeaan.trajectory import SinusoidReference
 
 #: The phase each condition is judged in: the assisted / resisted one; R over the whole cycle.
@@ -95,9 +94,7 @@ class DialPoint:
     @property
     def braking_share(self) -> float:
         """Braking work as a share of the person's positive work, 1 (NaN without work)."""
-        if not self.human_positive_work_j > 0:
-            return math.nan
-        return -self.braking_work_j / self.human_positive_work_j
+        return braking_share(self.braking_work_j, self.human_positive_work_j)
 
     def as_dict(self) -> dict:
         return {**asdict(self), "braking_share": self.braking_share}
@@ -157,25 +154,6 @@ def measure(subject, condition: str, *, preset: str = "safe", p_a: float = 0.5,
         theta_max=float(control["theta"][keep].max()),
         events={k: kinds.count(k) for k in sorted(set(kinds))},
     )
-
-
-def distinguishable_levels(samples) -> int:
-    """How many successive dial settings are told apart, rising.
-
-    ``samples[i]`` are the values (e.g. the median error over seeds) at the i-th setting,
-    in dial order. A setting counts as a new level when all its values lie above all the
-    values of the last counted level (their ranges over the seeds are separated, rising).
-    Returns the number of levels (1 when nothing rises; 0 without samples).
-    """
-    levels = 0
-    top = -math.inf
-    for values in samples:
-        values = np.asarray(values, dtype=float)
-        if levels == 0:
-            levels, top = 1, float(values.max())
-        elif float(values.min()) > top:
-            levels, top = levels + 1, float(values.max())
-    return levels
 
 
 def transparent_run(subject, condition: str, seed: int, duration_s: float = 12.0,

@@ -698,6 +698,7 @@ DIAL_QUANTITIES = ("yield_error_rad", "r_h", "mean_tau_e_nm", "torque_met_nm",
 
 def _dial_values(condition: str, phase: dict) -> dict[str, float]:
     """The :data:`DIAL_QUANTITIES` of one session's phase summary (NaN where absent)."""
+    from kneeaan.report.metrics import braking_share
     from kneeaan.workflows.dial import YIELD_SIGN
 
     def get(name):
@@ -710,7 +711,7 @@ def _dial_values(condition: str, phase: dict) -> dict[str, float]:
             "mean_tau_e_nm": get("mean_tau_e_nm"),
             "torque_met_nm": -sign * get("mean_tau_e_nm"),
             "braking_work_j": braking, "human_work_j": human,
-            "braking_share": -braking / human if human > 0 else math.nan}
+            "braking_share": braking_share(braking, human)}
 
 
 def _median_error(phase: dict) -> float:
