@@ -38,16 +38,13 @@ from pydantic import (
     model_validator,
 )
 
-from kneeaan.config import MAX_SESSION_S, FrozenModel, any_case, plain_message
+from kneeaan.config import CONDITIONS, MAX_SESSION_S, FrozenModel, any_case, plain_message
 from kneeaan.errors import ConfigError
 from kneeaan.exercise import ExercisePrescription
 from kneeaan.storage.paths import NAME_PATTERN, NAME_RULE
+from kneeaan.storage.profiles import Mode, Preset  # a person's choices, in any case
 
-Condition = Annotated[Literal["R", "EA", "ER", "FA", "FR"],
-                      any_case("R", "EA", "ER", "FA", "FR")]
-Mode = Annotated[Literal["aan", "passive", "assist", "safety", "pd"],
-                 any_case("aan", "passive", "assist", "safety", "pd")]
-Preset = Annotated[Literal["safe", "paper"], any_case("safe", "paper")]
+Condition = Annotated[Literal[CONDITIONS], any_case(*CONDITIONS)]
 Frequencies = Annotated[tuple[Annotated[float, Field(gt=0, le=5)], ...],
                         Field(min_length=1, description="reference frequencies, Hz")]
 Seconds = Annotated[float, Field(gt=0, le=MAX_SESSION_S, description="s")]
