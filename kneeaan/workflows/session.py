@@ -407,13 +407,13 @@ def _supervise(controller: ControllerProcess, sink: _LogSink, plan: SessionPlan,
     last_flush = last_update = time.monotonic()
     lost: str | None = None
     failure: KneeaanError | None = None
-    while True:
-        controller.beat()
+
+    def drain():
+        """Move the controller's new records and events into the log (and the outlet);
+        returns the records."""
         records = controller.drain_records()
         if len(records):
             sink.records(records)
-            rows += len(records)
-            last_record = records[-1]
             if outlet is not None:
                 outlet.push_records(records)
         for event in controller.drain_events():
@@ -421,6 +421,14 @@ def _supervise(controller: ControllerProcess, sink: _LogSink, plan: SessionPlan,
             events.append(event)
             if outlet is not None:
                 outlet.push_event(*event)
+        return records
+
+    while True:
+        controller.beat()
+        records = drain()
+        if len(records):
+            rows += len(records)
+            last_record = records[-1]
         if signals.received and not stop_sent:
             t_s = float(last_record["t"]) if last_record is not None else 0.0
             sink.event(t_s, "signal", f"{signals.received} received: safe stop")
@@ -430,17 +438,7 @@ def _supervise(controller: ControllerProcess, sink: _LogSink, plan: SessionPlan,
         state = controller.state
         if state in (State.DONE, State.FAILED):
             if controller.join(5.0) is not None or state == State.DONE:
-                records = controller.drain_records()
-                if len(records):
-                    sink.records(records)
-                    rows += len(records)
-                    if outlet is not None:
-                        outlet.push_records(records)
-                for event in controller.drain_events():
-                    sink.event(*event)
-                    events.append(event)
-                    if outlet is not None:
-                        outlet.push_event(*event)
+                rows += len(drain())
                 if state == State.FAILED:
                     failure = _controller_failure(controller)
                     t_s = float(last_record["t"]) if last_record is not None else 0.0
