@@ -76,7 +76,6 @@ def _gate(x: float) -> float:
     return max(0.0, math.tanh(x))
 
 
-
 class Behaviour:
     """The virtual person's intention, stepped once per control tick.
 
