@@ -13,6 +13,7 @@ Usage::
         [--conditions EA,FA] [--sweep p_a|p_s] [--values 0,0.25,0.5,0.75,1]
         [--seeds 1,2,3,4] [--duration 12] [--skip 4] [--workers 2] [--json]
         [--tracking-decades D] [--torque-reference zero|gravity|need] [--no-human-torque]
+        [--human-torque-exponent K]
 
 ``--draw N`` adds N subjects drawn around ``--subjects`` as ``kneeaan study --draw`` does
 (``--draw-seed``).
@@ -88,6 +89,8 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--tracking-decades", type=float, default=None)
     parser.add_argument("--torque-reference", default=None, choices=("zero", "gravity", "need"))
+    parser.add_argument("--human-torque-exponent", type=float, default=None,
+                        help="human_torque_tracking_exponent k (φ(m)^k·τ̂h in the MPC)")
     parser.add_argument("--no-human-torque", action="store_true",
                         help="human_torque_in_model = false (τ̂h for the FLA only)")
     parser.add_argument("--draw", type=int, default=0,
@@ -106,6 +109,8 @@ def main() -> None:
         fields["tracking_weight_decades"] = args.tracking_decades
     if args.torque_reference is not None:
         fields["torque_reference"] = args.torque_reference
+    if args.human_torque_exponent is not None:
+        fields["human_torque_tracking_exponent"] = args.human_torque_exponent
     if args.no_human_torque:
         fields["human_torque_in_model"] = False
     values = [float(v) for v in args.values.split(",")]
@@ -122,8 +127,8 @@ def main() -> None:
           f"{args.duration:g} s runs, metrics from {args.skip:g} s; overrides {fields or 'none'}")
     print("| preset | subject | cond | " + args.sweep + " | mean m | median θ−θr (rad) | spread "
           "| mean τe (N·m) | braking (J) | human work (J) | human +work (J) | braking share "
-          "| R_h | max θ̇ |")
-    print("|---" * 14 + "|")
+          "| beyond support | R_h | max θ̇ |")
+    print("|---" * 15 + "|")
     for preset in args.presets.split(","):
         for subject in names:
             for cond in args.conditions.split(","):
@@ -142,7 +147,8 @@ def main() -> None:
                           f"{np.ptp(med):.3f} | {mean('mean_tau_e_nm'):+.2f} | "
                           f"{mean('braking_work_j'):.1f} | {mean('human_work_j'):.1f} | "
                           f"{mean('human_positive_work_j'):.1f} | "
-                          f"{mean('braking_share'):.2f} | {mean('r_h'):.3f} | "
+                          f"{mean('braking_share'):.2f} | "
+                          f"{mean('braking_beyond_support_share'):.2f} | {mean('r_h'):.3f} | "
                           f"{max(r['max_abs_theta_dot'] for r in sel):.2f} |")
                 print(f"<!-- {preset} {subject} {cond}: {distinguishable_levels(errors)} "
                       f"distinguishable levels of the yielding error over {args.sweep} -->")

@@ -10,7 +10,14 @@ import pytest
 
 from kneeaan.control.law import LawConfig
 from kneeaan.hardware.sim import load_virtual_subject
-from kneeaan.mpc.ocp import CONSTANTS, OcpStructure, build_ocp, param_layout, tracking_factor
+from kneeaan.mpc.ocp import (
+    CONSTANTS,
+    OcpStructure,
+    build_ocp,
+    human_torque_factor,
+    param_layout,
+    tracking_factor,
+)
 from kneeaan.report.metrics import work_terms
 from kneeaan.report.sweep import distinguishable_levels
 from kneeaan.workflows.dial import YIELD_SIGN, measure, transparent_run
@@ -27,24 +34,54 @@ def test_tracking_factor_is_the_papers_m_at_zero_decades_and_spans_decades_other
     assert f[5] == pytest.approx(0.5 * 10 ** -1.5)
 
 
-def _ocp_terms(torque_reference: str, tau_h: float, theta: float, decades: float, m: float):
-    """The OCP's torque residual of stage 0 and its tracking weight, at u_0 = 0."""
-    n = 2
-    ocp = build_ocp(OcpStructure(n, 1, torque_reference, True))
+def _ocp_parameters(ocp, n: int, tau_h: float, decades: float, m: float,
+                    exponent: float = 0.0) -> np.ndarray:
     layout = param_layout(n)
     p = np.zeros(ocp.p.shape[0])
     consts = dict.fromkeys(CONSTANTS, 0.0)
     consts.update(inertia=1.0, gravity_torque=10.0, dt_s=0.01, w_theta=1e4, w_tau=0.1,
                   theta_max=1.4, theta_dot_min=-2, theta_dot_max=2, tau_min=-25,
-                  tau_max=25, tracking_decades=decades)
+                  tau_max=25, tracking_decades=decades, human_torque_exponent=exponent)
     p[layout.constants] = [consts[k] for k in CONSTANTS]
     p[layout.tau_h_hat] = tau_h
     p[layout.mode_weight] = m
+    return p
+
+
+def _ocp_terms(torque_reference: str, tau_h: float, theta: float, decades: float, m: float):
+    """The OCP's torque residual of stage 0 and its tracking weight, at u_0 = 0."""
+    n = 2
+    ocp = build_ocp(OcpStructure(n, 1, torque_reference, True))
+    p = _ocp_parameters(ocp, n, tau_h, decades, m)
     w = np.zeros(ocp.w.shape[0])
     w[0] = theta
     f = ca.Function("terms", [ocp.w, ocp.p], [ocp.residuals, ocp.residual_weights])
     residuals, weights = (np.asarray(x).ravel() for x in f(w, p))
     return residuals[1], weights[0]
+
+
+def _predicted_velocity_gain(tau_h: float, m: float, decades: float, exponent: float) -> float:
+    """θ̇ at the end of the first interval from rest at θ = 0, u = 0 (rad/s): what the
+    OCP's dynamics make of the person's torque."""
+    n = 2
+    ocp = build_ocp(OcpStructure(n, 1, "zero", True))
+    p = _ocp_parameters(ocp, n, tau_h, decades, m, exponent)
+    f = ca.Function("g", [ocp.w, ocp.p], [ocp.g])
+    w = np.zeros(ocp.w.shape[0])
+    return float(np.asarray(f(w, p)).ravel()[1])  # F(x0, u0)[θ̇] − θ̇_1 with θ̇_1 = 0
+
+
+def test_the_mpcs_prediction_carries_the_persons_torque_as_far_as_it_tracks():
+    # k = 0: the paper's model, the whole τ̂h at every m
+    full = _predicted_velocity_gain(5.0, 1.0, 3.0, 0.0)
+    assert full == pytest.approx(5.0 * 0.01, rel=0.02)  # τ̂h/J·dt with J = 1, B = 0
+    assert _predicted_velocity_gain(5.0, 0.3, 3.0, 0.0) == pytest.approx(full)
+    # k > 0: φ(m)^k of it; all of it at m = 1, less as m falls, none of it without τ̂h
+    for m in (1.0, 0.5, 0.2):
+        share = tracking_factor(m, 3.0) ** 0.25
+        assert _predicted_velocity_gain(5.0, m, 3.0, 0.25) == pytest.approx(share * full)
+    assert human_torque_factor(1.0, 0.25) == 1.0
+    assert human_torque_factor(0.0, 0.0) == 1.0 and human_torque_factor(0.0, 0.25) < 1e-2
 
 
 def test_torque_references_in_the_ocp():
@@ -59,14 +96,15 @@ def test_torque_references_in_the_ocp():
     assert _ocp_terms("zero", 0.0, theta, 3.0, 0.5)[1] == pytest.approx(0.5 * 10 ** -1.5)
 
 
-def test_presets_set_the_tracking_decades_and_the_mpc_copy_follows():
-    assert LawConfig(preset="paper").mpc.tracking_weight_decades == 0.0
+@pytest.mark.parametrize("name, safe_value", [("tracking_weight_decades", 3.0),
+                                              ("human_torque_tracking_exponent", 0.25)])
+def test_presets_set_the_dial_settings_and_the_mpc_copy_follows(name, safe_value):
+    assert getattr(LawConfig(preset="paper").mpc, name) == 0.0  # the paper's equations
     safe = LawConfig()
-    assert safe.tracking_weight_decades > 0
-    assert safe.mpc.tracking_weight_decades == safe.tracking_weight_decades
-    assert LawConfig(tracking_weight_decades=1.5).mpc.tracking_weight_decades == 1.5
-    with pytest.raises(ValueError, match="tracking_weight_decades"):
-        LawConfig(tracking_weight_decades=1.0, mpc={"tracking_weight_decades": 2.0})
+    assert getattr(safe, name) == getattr(safe.mpc, name) == safe_value
+    assert getattr(LawConfig(**{name: 1.5}).mpc, name) == 1.5
+    with pytest.raises(ValueError, match=name):
+        LawConfig(**{name: 1.0}, mpc={name: 2.0})
 
 
 def test_work_terms_count_braking_and_the_persons_positive_work():
@@ -120,6 +158,32 @@ def test_the_leg_never_drops_under_safe_for_any_ps(ps_dial, cond):
         assert 0.0 < p.theta_min and p.theta_max < 1.4, (p_s, p.theta_min, p.theta_max)
         assert p.max_abs_theta_dot <= 2.0, (p_s, p.max_abs_theta_dot)
         assert "safe-stop" not in p.events
+
+
+@pytest.fixture(scope="module")
+def pa_dial():
+    """EA and FA at pA = 0, 0.25, 0.5 under `safe` (pS = 1, seed 1), as long as the
+    benchmark's runs (the first extensions, while the person learns their effort, left out)."""
+    return {(cond, p_a): measure(S1, cond, p_a=p_a, p_s=1.0, seed=1, duration_s=12.0,
+                                 skip_s=4.0)
+            for cond in ("EA", "FA") for p_a in (0.0, 0.25, 0.5)}
+
+
+@pytest.mark.parametrize("cond", ["EA", "FA"])
+def test_the_robot_yields_to_an_assisting_person_as_pa_rises_to_the_papers_point(pa_dial,
+                                                                                 cond):
+    """Issue 13 (items 1 and 4 in part): at pA = 0 the robot holds the reference against the
+    person who assists; raising pA to the paper's 0.5 lets them take the leg ahead, step by
+    step, and in extension the robot then brakes little of their work. (The regulating
+    person eases off once the robot carries the leg, so above 0.5 the error does not keep
+    rising: docs/control.md.)"""
+    ahead = [YIELD_SIGN[cond] * pa_dial[cond, p_a].median_error_rad for p_a in (0, 0.25, 0.5)]
+    assert abs(ahead[0]) <= 0.02, ahead
+    assert ahead[0] < ahead[1] < ahead[2] and ahead[2] >= 0.025, ahead
+    point = pa_dial[cond, 0.5]
+    assert point.max_abs_theta_dot <= 2.0 and "safe-stop" not in point.events, point
+    if cond == "EA":
+        assert point.braking_share <= 0.1, point
 
 
 @pytest.mark.parametrize("preset", ["paper", "safe"])

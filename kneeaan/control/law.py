@@ -61,7 +61,8 @@ _TICK_FLOATS_CONTIGUOUS = all(
     for i, name in enumerate(_TICK_FLOATS))
 
 #: Preset settings the MPC settings hold a copy of (always equal to the law's).
-_MPC_COPIES = ("torque_reference", "human_torque_in_model", "tracking_weight_decades")
+MPC_COPIES = ("torque_reference", "human_torque_in_model", "tracking_weight_decades",
+               "human_torque_tracking_exponent")
 
 #: Run-time adjustable parameters (``ControlLaw.set_parameter``) and their ranges.
 RUNTIME_PARAMETERS = {"p_a": (0.0, 1.0), "p_s": (0.0, 1.0), "r_th": (0.0, 1.0)}
@@ -141,15 +142,17 @@ class LawConfig(PresetSettings):
     The settings a preset selects (``torque_reference``, ``human_torque_in_model``,
     ``horizon_prediction``, ``soft_start_s``, ``adaptation``, ``mode_weight_rise_per_s``)
     take the preset's value unless given; ``describe_differences(cfg)`` lists those that
-    differ. ``mpc``'s own ``torque_reference``, ``human_torque_in_model`` and
-    ``tracking_weight_decades`` always equal the law's.
+    differ. ``mpc``'s own ``torque_reference``, ``human_torque_in_model``,
+    ``tracking_weight_decades`` and ``human_torque_tracking_exponent`` always equal the
+    law's.
 
     Attributes
     ----------
     mode : {"aan", "passive", "assist", "safety", "pd"}
     preset : {"paper", "safe"}
     torque_reference, human_torque_in_model, horizon_prediction, soft_start_s, adaptation,
-    mode_weight_rise_per_s, bound_margin_rad, bound_margin_rad_s, tracking_weight_decades
+    mode_weight_rise_per_s, bound_margin_rad, bound_margin_rad_s, tracking_weight_decades,
+    human_torque_tracking_exponent
         See ``kneeaan.control.presets.PresetSettings``.
     p_a, p_s : float
         Assistance and safety levels pA, pS in [0, 1] (paper 0.5 and 1.0).
@@ -207,14 +210,14 @@ class LawConfig(PresetSettings):
         elif isinstance(mpc, dict):
             mpc_given = mpc
         for name in PRESET_FIELDS:
-            in_mpc = name in _MPC_COPIES and name in mpc_given
+            in_mpc = name in MPC_COPIES and name in mpc_given
             if name not in data or (data[name] is None and name != "mode_weight_rise_per_s"):
                 data[name] = mpc_given[name] if in_mpc else getattr(chosen, name)
             elif in_mpc and mpc_given[name] != data[name]:
                 raise ValueError(
                     f"{name} is {data[name]!r} but mpc.{name} is {mpc_given[name]!r}: set it "
                     "once (on the law configuration)")
-        update = {name: data[name] for name in _MPC_COPIES}
+        update = {name: data[name] for name in MPC_COPIES}
         if isinstance(mpc, MpcSettings):
             data["mpc"] = mpc.model_copy(update=update)
         else:

@@ -17,6 +17,7 @@ setting                  ``paper``              ``safe`` (default)
 ``bound_margin_rad``     0.0                    0.05 rad (MPC θ bounds shrunk)
 ``bound_margin_rad_s``   0.0                    0.5 rad/s (MPC θ̇ bounds shrunk)
 ``tracking_weight_decades`` 0 (linear m)        3 (m·10^(−3·(1−m)))
+``human_torque_tracking_exponent`` 0 (full τ̂h) 0.25 (φ(m)^0.25·τ̂h)
 =======================  =====================  ==============================
 """
 
@@ -68,6 +69,11 @@ class PresetSettings(FrozenModel):
         paper's linear m, which at wθ/wτ = 1e5 leaves the MPC stiff until m ≲ 0.1; with
         D = 3 the stiffness falls by three more decades from m = 1 to m → 0, so pS and pA act
         over the whole range of m (docs/control.md, "The compliance dial").
+    human_torque_tracking_exponent : float
+        k of the share ``φ(m)^k`` of τ̂h the MPC's prediction carries (``MpcSettings``):
+        0 is the paper's full τ̂h; with k = 0.25 a robot asked to yield (low m) no longer
+        foresees an assisting person's whole torque as a runaway and brakes them for it
+        (docs/control.md, "The compliance dial").
     bound_margin_rad, bound_margin_rad_s : float
         How far inside the configured joint and velocity limits the MPC's (soft) state
         bounds lie, rad and rad/s. The MPC's bounds are soft and hold only at the interval
@@ -85,6 +91,7 @@ class PresetSettings(FrozenModel):
     bound_margin_rad: float = Field(ge=0.0, le=0.5)
     bound_margin_rad_s: float = Field(ge=0.0, le=2.0)
     tracking_weight_decades: float = Field(ge=0.0, le=8.0)
+    human_torque_tracking_exponent: float = Field(ge=0.0, le=4.0)
 
 
 PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
@@ -99,6 +106,7 @@ PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
             bound_margin_rad=0.0,
             bound_margin_rad_s=0.0,
             tracking_weight_decades=0.0,
+            human_torque_tracking_exponent=0.0,
         ),
         "safe": PresetSettings(
             torque_reference="gravity",
@@ -110,6 +118,7 @@ PRESETS: MappingProxyType[str, PresetSettings] = MappingProxyType(
             bound_margin_rad=0.05,
             bound_margin_rad_s=0.5,
             tracking_weight_decades=3.0,
+            human_torque_tracking_exponent=0.25,
         ),
     }
 )

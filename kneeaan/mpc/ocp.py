@@ -41,7 +41,7 @@ G_STAGE = 6
 CONSTANTS = (
     "inertia", "damping", "gravity_torque", "dt_s", "w_theta", "w_tau", "terminal_weight",
     "slack_penalty", "theta_min", "theta_max", "theta_dot_min", "theta_dot_max",
-    "tau_min", "tau_max", "shift_fraction", "tracking_decades",
+    "tau_min", "tau_max", "shift_fraction", "tracking_decades", "human_torque_exponent",
 )
 #: Small quadratic slack weight (scaled units) keeping the QP strictly convex in the slacks.
 SLACK_QUADRATIC = 1e-2
@@ -122,6 +122,7 @@ def constants_vector(settings: MpcSettings, params: KneeParams) -> np.ndarray:
         "tau_max": settings.tau_bounds[1],
         "shift_fraction": min(1.0, settings.tick_s / settings.dt_s),
         "tracking_decades": settings.tracking_weight_decades,
+        "human_torque_exponent": settings.human_torque_tracking_exponent,
     }
     return np.array([values[name] for name in CONSTANTS], dtype=float)
 
@@ -176,6 +177,21 @@ def tracking_factor(mode_weight, decades):
     return mode_weight * 10.0 ** (-decades * (1.0 - mode_weight))
 
 
+def human_torque_factor(tracking, exponent):
+    """The share of τ̂h the MPC's prediction carries, ``φ^k`` (1), for the tracking factor
+    φ = :func:`tracking_factor` and ``k`` = ``MpcSettings.human_torque_tracking_exponent``.
+
+    k = 0 is the paper's model (the whole τ̂h, whatever m). With k > 0 the prediction
+    carries the person's torque to the extent the MPC tracks: at m = 1 all of it (the
+    robot holds the reference against the person, cancelling what it foresees), as m
+    falls less of it, so a robot asked to yield no longer predicts that an assisting
+    person runs the leg away and brakes them for it (docs/control.md). φ is floored at
+    1e-12 so that φ^k stays finite and 0^0 does not arise; works on floats, numpy arrays
+    and casadi expressions.
+    """
+    return ca.fmax(tracking, 1e-12) ** exponent
+
+
 def _torque_reference(kind: str, theta, tau_h_hat, c: dict):
     """r_k of the torque cost (N·m): 0 (``zero``), τg·sin θ (``gravity``) or the need after
     the person's estimated contribution, ``clip(τg·sin θ − τ̂h, τmin, τmax)`` (``need``)."""
@@ -199,6 +215,7 @@ def build_ocp(structure: OcpStructure) -> Ocp:
     tau_h = p[layout.tau_h_hat]
     mode_weight = ca.fmin(ca.fmax(p[layout.mode_weight], 0.0), 1.0)  # DESIGN §1.2
     tracking = tracking_factor(mode_weight, c["tracking_decades"])
+    human_share = human_torque_factor(tracking, c["human_torque_exponent"])
     tau_ratio = c["w_tau"] / c["w_theta"]
     inf = ca.inf
 
@@ -212,7 +229,7 @@ def build_ocp(structure: OcpStructure) -> Ocp:
         x_k, x_next = state(k), state(k + 1)
         u_k = w[STAGE * k + 2]
         slack = w[STAGE * k + 3: STAGE * k + 5]
-        tau_h_k = tau_h[k] if structure.human_torque_in_model else 0.0
+        tau_h_k = human_share[k] * tau_h[k] if structure.human_torque_in_model else 0.0
         g.append(rk4_step(x_k, u_k, tau_h_k, model, c["dt_s"], structure.rk4_steps) - x_next)
         lbg += [0.0, 0.0]
         ubg += [0.0, 0.0]

@@ -52,6 +52,12 @@ class MpcSettings(FrozenModel):
         description="D of the tracking weight m·10^(−D·(1−m))·w_theta: how many decades "
         "beyond the paper's linear m (D = 0) the tracking weight falls as m goes 1 → 0 "
         "(docs/control.md, 'The compliance dial')")
+    human_torque_tracking_exponent: float = Field(
+        0.0, ge=0.0, le=4.0,
+        description="k of the person's torque in the MPC's prediction, φ(m)^k·τ̂h with φ(m) "
+        "the tracking factor: 0 is the paper's full τ̂h; with k > 0 the MPC counteracts "
+        "the person only as far as it is asked to track (docs/control.md, 'The compliance "
+        "dial')")
     terminal_weight: float = Field(
         0.0,
         ge=0,

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kneeaan.control.law import ControlLaw, LawConfig
+from kneeaan.control.law import MPC_COPIES, ControlLaw, LawConfig
 from kneeaan.control.presets import PRESET_FIELDS, describe_differences
 from kneeaan.control.record import RECORD_DTYPE
 from kneeaan.errors import ConfigError, check_option
@@ -184,7 +184,7 @@ def replay_config(base: dict, *, preset: str | None = None, p_a: float | None = 
             for name in PRESET_FIELDS:
                 if name not in kept:
                     data.pop(name, None)
-            for name in ("torque_reference", "human_torque_in_model"):
+            for name in MPC_COPIES:
                 data["mpc"].pop(name, None)
             data["preset"] = preset
     for option, name, value in (("--p-a", "p_a", p_a), ("--p-s", "p_s", p_s)):

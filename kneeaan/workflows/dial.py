@@ -64,6 +64,10 @@ class DialPoint:
         Human torque ratio (paper eq. 14), 1.
     braking_work_j : float
         ``∫min(0, τe·θ̇)dt``, J (≤ 0).
+    braking_beyond_support_j : float
+        ``∫min(0, (τe − clip(τe, 0, τg·sin θ))·θ̇)dt``, J (≤ 0): braking by the robot's
+        torque beyond carrying the leg's weight (holding up a descending leg by up to its
+        weight is support, not braking the person who lowers it).
     human_work_j, human_positive_work_j : float
         ``∫τh·θ̇ dt`` and ``∫max(0, τh·θ̇)dt`` with the simulator's true τh, J.
     max_abs_theta_dot, theta_min, theta_max : float
@@ -84,6 +88,7 @@ class DialPoint:
     rms_tau_e_nm: float
     r_h: float
     braking_work_j: float
+    braking_beyond_support_j: float
     human_work_j: float
     human_positive_work_j: float
     max_abs_theta_dot: float
@@ -96,8 +101,14 @@ class DialPoint:
         """Braking work as a share of the person's positive work, 1 (NaN without work)."""
         return braking_share(self.braking_work_j, self.human_positive_work_j)
 
+    @property
+    def braking_beyond_support_share(self) -> float:
+        """Braking beyond the leg's support as a share of the person's positive work, 1."""
+        return braking_share(self.braking_beyond_support_j, self.human_positive_work_j)
+
     def as_dict(self) -> dict:
-        return {**asdict(self), "braking_share": self.braking_share}
+        return {**asdict(self), "braking_share": self.braking_share,
+                "braking_beyond_support_share": self.braking_beyond_support_share}
 
 
 def measure(subject, condition: str, *, preset: str = "safe", p_a: float = 0.5,
@@ -138,6 +149,10 @@ def measure(subject, condition: str, *, preset: str = "safe", p_a: float = 0.5,
     m = phase_metrics(control, mask, tick_period(t))
     dt = tick_period(t)
     human_power = control["sim_tau_h"][mask] * control["theta_dot"][mask]
+    tau_e = control["tau_e"][mask]
+    support = cfg.knee.gravity_torque * np.sin(control["theta"][mask])
+    beyond_support = tau_e - np.clip(tau_e, 0.0, support)
+    braking_beyond = np.minimum(0.0, beyond_support * control["theta_dot"][mask])
     return DialPoint(
         condition=condition, p_a=p_a, p_s=p_s, seed=seed,
         mean_mode_weight=float(np.mean(control["mode_weight"][mask])),
@@ -147,6 +162,7 @@ def measure(subject, condition: str, *, preset: str = "safe", p_a: float = 0.5,
         rms_error_rad=m.abs_error_rms,
         mean_tau_e_nm=m.mean_tau_e, rms_tau_e_nm=m.rms_tau_e, r_h=m.r_h,
         braking_work_j=m.braking_work_j,
+        braking_beyond_support_j=float(np.sum(braking_beyond) * dt),
         human_work_j=float(np.sum(human_power) * dt),
         human_positive_work_j=m.human_work_j,
         max_abs_theta_dot=float(np.abs(control["theta_dot"][keep]).max()),
