@@ -1,8 +1,10 @@
 """The virtual study: the paper's qualitative claims from the JSON, the report, executors.
 
 The full paper study (protocols/paper-study.toml: calibration, then 5 x 24 s AAN sessions;
-three paper subjects; paper preset) runs once per test session (about 1.5-2 minutes on 2
-cores, see docs/performance.md); every claim is its own test on the report's JSON.
+three paper subjects; both presets, one calibration per subject) runs once per test session
+(about 2-3 minutes on 2 cores, see docs/performance.md); every claim of the paper's
+controller is its own test on the report's JSON, and the `safe` controller's claims and its
+compliance margin (issue 13, item 4) are checked too.
 """
 
 import json
@@ -39,7 +41,7 @@ def _spec(protocol, names=PAPER_SUBJECTS, **kw):
 @pytest.fixture(scope="session")
 def paper_study(tmp_path_factory):
     protocol = load_protocol(ROOT / "protocols" / "paper-study.toml")
-    study = run_study(_spec(protocol, presets=("paper",)), workers=2)
+    study = run_study(_spec(protocol, presets=("paper", "safe")), workers=2)
     report = build_study_report(study, tmp_path_factory.mktemp("study-report"))
     return study, report, json.loads(report.json_path.read_text())
 
@@ -112,8 +114,20 @@ def test_report_files_and_side_by_side_numbers(paper_study):
     assert 0 < cal["HTE RMSE, mean (N·m)"]["cohort"] < 10
     assert 0 < cal["limb identification RMSE, mean (N·m)"]["cohort"] < 5
     assert all(c["holds"] for c in numbers["claims"]["paper"]), numbers["claims"]["paper"]
-    # the simulated time: 3 subjects x (exo + limb + HTE + 5 x 24 s) plus the stop ramps
-    assert numbers["sim_s"] > 3 * (5 * 24)
+    # the simulated time: 3 subjects x (exo + limb + HTE + 2 presets x 5 x 24 s)
+    assert numbers["sim_s"] > 3 * (2 * 5 * 24)
+
+
+def test_the_safe_controller_keeps_the_claims_and_yields_to_assistance(paper_study):
+    """Issue 13, item 4: under `safe` at the paper's pA = 0.5, pS = 1 every claim holds and
+    the assisted phases are more compliant than R by at least 0.03 rad, the leg ahead of
+    the reference (measured 0.034-0.037 rad over seeds 0-4, docs/study.md)."""
+    _, _, numbers = paper_study
+    assert all(c["holds"] for c in numbers["claims"]["safe"]), numbers["claims"]["safe"]
+    for cond, phase, ahead in (("EA", "extension", 1.0), ("FA", "flexion", -1.0)):
+        error = _cell(numbers, cond, phase, "median_error_rad", preset="safe")
+        r = abs(_cell(numbers, "R", phase, "median_error_rad", preset="safe"))
+        assert ahead * error - r >= 0.03, (cond, error, r)
 
 
 # ---------------------------------------------------------------------- executors
