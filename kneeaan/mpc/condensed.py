@@ -89,6 +89,32 @@ def _check_continuity_structure(lin, n: int) -> None:
             raise SolverError("condensed QP: a continuity row is not F(x_k, u_k) − x_{k+1}")
 
 
+def _stage_blocks(hess: ca.Sparsity, n: int) -> list[int]:
+    """Where the glue's Riccati recursion finds H: for each interval k the 3 × 3 block of
+    ``[θ_k, θ̇_k, u_k]`` (row-major), then the 2 × 2 block of ``x_N``, as indices of H's
+    nonzeros (−1: structurally zero). H must have no other nonzero (no coupling of two
+    intervals): else refused."""
+    nz = {}
+    colind, rows = hess.colind(), hess.row()
+    for col in range(hess.size2()):
+        for q in range(colind[col], colind[col + 1]):
+            nz[(rows[q], col)] = q
+    table, covered = [], set()
+    for k in range(n + 1):
+        base, size = 3 * k, 3 if k < n else 2
+        for i in range(3):
+            for j in range(3):
+                inside = i < size and j < size
+                key = (base + i, base + j)
+                table.append(nz.get(key, -1) if inside else -1)
+                if inside:
+                    covered.add(key)
+    if not set(nz) <= covered:
+        raise SolverError("condensed QP: the Hessian couples two intervals (the Riccati "
+                          "factorisation needs it block-diagonal by interval)")
+    return table
+
+
 def _c_array(kind: str, name: str, values) -> str:
     body = ", ".join(str(int(v)) for v in values) or "0"
     return f"static const {kind} {name}[] = {{{body}}};"
@@ -121,13 +147,8 @@ def build_condensed_hard_step(ocp: Ocp, settings, name: str, *,
                          list(OUTPUT_NAMES))
     hess = lin.hess.sparsity()
     u_warm = [STAGE * k + 2 for k in range(n)]
-    # columns of M that may be non-zero in row r: x_k depends on u_0..u_{k-1}, u_k on u_k
-    m_hi = [r // 3 + 1 if r % 3 == 2 else r // 3 for r in range(n_red)]
     colind, rows = hess.colind(), hess.row()
-    t_hi = [0] * n_red  # row r of H·M is zero from this column on
-    for col in range(n_red):
-        for r in rows[colind[col]:colind[col + 1]]:
-            t_hi[r] = max(t_hi[r], m_hi[col])
+    rinv_rows = [a * n - a * (a - 1) // 2 for a in range(n)]  # DAQP's packed Rinv rows
     lower_rows = [G_STAGE * (j - 1) + 2 + 2 * i for j in range(1, n + 1) for i in (0, 1)]
     prelude = "\n".join([
         f"#define KN_FN {name}",
@@ -145,7 +166,8 @@ def build_condensed_hard_step(ocp: Ocp, settings, name: str, *,
         f"#define KN_SZ_W {max(linearise.sz_w(), finish.sz_w())}",
         _c_array("int", "KN_H_COLIND", colind),
         _c_array("int", "KN_H_ROW", rows),
-        _c_array("int", "KN_T_HI", t_hi),
+        _c_array("int", "KN_HB", _stage_blocks(hess, n)),
+        _c_array("int", "KN_RINV_ROW", rinv_rows),
         _c_array("int", "KN_WS_U", u_warm),
         _c_array("int", "KN_WS_XLO", lower_rows),
         _c_array("int", "KN_WS_XUP", [r + 1 for r in lower_rows]),

@@ -40,10 +40,12 @@ int KN_FIN(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_re
 typedef struct {
     /* linearisation */
     casadi_real hnz[KN_NNZ_H], grad[KN_NR], ab[6 * KN_N], c[KN_NG], lb[KN_NR], ub[KN_NR];
-    /* condensing */
-    casadi_real M[KN_NR * KN_N], m[KN_NR], T[KN_NR * KN_N], y[KN_NR];
-    /* the QP for DAQP: the input bounds, then the state rows in `rows` (in that order) */
-    c_float H[KN_N * KN_N], f[KN_N], A[KN_NG * KN_N], blower[KN_NC], bupper[KN_NC];
+    /* the affine part m of Δw = M z + m, H m + ∇f, and the Riccati factors per interval:
+     * feedback K_k, closed loop A_k + B_k K_k (column-major), 1/√(R_k + B_kᵀ P_{k+1} B_k) */
+    casadi_real m[KN_NR], y[KN_NR], K[2 * KN_N], Acl[4 * KN_N], inv_d[KN_N];
+    /* the QP for DAQP, inputs in reverse order (DAQP variable i is u_{N-1-i}): the input
+     * bounds, then the state rows in `rows` (in that order) */
+    c_float f[KN_N], A[KN_NG * KN_N], blower[KN_NC], bupper[KN_NC];
     c_float row_lower[KN_NG], row_upper[KN_NG];
     int sense[KN_NC], rows[KN_NG], n_rows, in_qp[KN_NG];
     c_float x[KN_N], lam[KN_NC];
@@ -66,26 +68,30 @@ static int kn_used[KN_MAX_MEM];
 
 static void kn_setup(kn_slot* s) {
     DAQPProblem* qp = &s->qp;
+    c_float* H = (c_float*) calloc(KN_N * KN_N, sizeof(c_float));
     int i;
+    if (!H) return;
     daqp_default_settings(&s->settings);
     s->settings.primal_tol = KN_PRIMAL_TOL;
     s->settings.iter_limit = KN_ITER_LIMIT;
     /* a positive definite placeholder with every row: setup_daqp allocates for the
-     * largest QP (3N constraints) and forms its LDP once */
-    /* not diagonal: see kn_daqp */
-    for (i = 0; i < KN_N; ++i) s->H[i * KN_N + i] = 2.0;
-    for (i = 0; i + 1 < KN_N; ++i) s->H[i * KN_N + i + 1] = 0.5;
+     * largest QP (3N constraints); not diagonal, so that DAQP keeps a dense Rinv, which
+     * kn_factor overwrites on every solve */
+    for (i = 0; i < KN_N; ++i) H[i * KN_N + i] = 2.0;
+    for (i = 0; i + 1 < KN_N; ++i) H[i * KN_N + i + 1] = 0.5;
     for (i = 0; i < KN_NG; ++i) s->A[i * KN_N + i / 2] = 1.0;
     for (i = 0; i < KN_NC; ++i) {
         s->blower[i] = -DAQP_INF;
         s->bupper[i] = DAQP_INF;
     }
     qp->n = KN_N; qp->m = KN_NC; qp->ms = KN_N;
-    qp->H = s->H; qp->f = s->f; qp->A = s->A;
+    qp->H = H; qp->f = s->f; qp->A = s->A;
     qp->blower = s->blower; qp->bupper = s->bupper; qp->sense = s->sense;
     s->work.settings = &s->settings;
     s->work.bnb = NULL;
-    s->ready = setup_daqp(qp, &s->work, NULL) >= 0;
+    s->ready = setup_daqp(qp, &s->work, NULL) >= 0 && s->work.Rinv != NULL;
+    qp->H = NULL;  /* never read again: Rinv comes from kn_factor */
+    free(H);
 }
 
 /* DAQP's working set from the signs of multipliers (casadi's convention: λ < 0 at a
@@ -94,10 +100,80 @@ static int kn_sense(casadi_real lam) {
     return lam < 0 ? (ACTIVE | LOWER) : (lam > 0 ? ACTIVE : 0);
 }
 
-/* Put state row q (x_{q/2+1}, component q%2) into the QP as its last row. */
+#define KN_REV(k) (KN_N - 1 - (k))  /* DAQP's variable of u_k, and u of DAQP's k */
+/* entry t of H by the stage-block table (KN_HB: -1 where H is structurally zero) */
+#define KN_HV(t) (KN_HB[t] < 0 ? 0.0 : s->hnz[KN_HB[t]])
+
+/* The condensed Hessian's factor by the Riccati recursion of the homogeneous problem
+ * (x_0 = 0, inputs z): ½ zᵀ H_c z = ½ Σ_k d_k² (z_k − K_k x_k)², so H_c = Wᵀ W with
+ * (W z)_k = d_k (z_k − K_k x_k), lower triangular; W⁻¹ is the closed loop driven by v,
+ * z_k = v_k / d_k + K_k x_k. With the inputs in reverse order W becomes upper triangular:
+ * DAQP's R (H = Rᵀ R), and W⁻¹ its Rinv, written here into DAQP's packed rows — O(N²),
+ * where DAQP's own Cholesky and inverse of H_c are O(N³). 0 on success, 1 if some
+ * R_k + B_kᵀ P_{k+1} B_k is not positive (H_c not positive definite). */
+static int kn_factor(kn_slot* s) {
+    const int n = KN_N;
+    c_float* rinv = s->work.Rinv;
+    casadi_real p00, p01, p11, pb0, pb1, re, g0, g1, k0, k1, x0, x1, t0;
+    casadi_real pa00, pa01, pa10, pa11;
+    int k, i;
+    p00 = KN_HV(9 * n); p01 = KN_HV(9 * n + 1); p11 = KN_HV(9 * n + 4);
+    for (k = n - 1; k >= 0; --k) {
+        const casadi_real* ab = s->ab + 6 * k;  /* A_k column-major, then B_k */
+        const int t = 9 * k;                     /* block [θ_k, θ̇_k, u_k]² of H */
+        pb0 = p00 * ab[4] + p01 * ab[5];
+        pb1 = p01 * ab[4] + p11 * ab[5];
+        re = KN_HV(t + 8) + ab[4] * pb0 + ab[5] * pb1;
+        if (!(re > 0.0 && re < INFINITY)) return 1;
+        g0 = KN_HV(t + 2) + ab[0] * pb0 + ab[1] * pb1;
+        g1 = KN_HV(t + 5) + ab[2] * pb0 + ab[3] * pb1;
+        k0 = -g0 / re; k1 = -g1 / re;
+        s->K[2 * k] = k0; s->K[2 * k + 1] = k1;
+        s->inv_d[k] = 1.0 / sqrt(re);
+        s->Acl[4 * k] = ab[0] + ab[4] * k0;
+        s->Acl[4 * k + 1] = ab[1] + ab[5] * k0;
+        s->Acl[4 * k + 2] = ab[2] + ab[4] * k1;
+        s->Acl[4 * k + 3] = ab[3] + ab[5] * k1;
+        if (k == 0) break;  /* P_0 is not needed: x_0 is fixed */
+        pa00 = p00 * ab[0] + p01 * ab[1]; pa10 = p01 * ab[0] + p11 * ab[1];
+        pa01 = p00 * ab[2] + p01 * ab[3]; pa11 = p01 * ab[2] + p11 * ab[3];
+        p00 = KN_HV(t) + ab[0] * pa00 + ab[1] * pa10 - g0 * g0 / re;
+        p01 = KN_HV(t + 1) + ab[0] * pa01 + ab[1] * pa11 - g0 * g1 / re;
+        p11 = KN_HV(t + 4) + ab[2] * pa01 + ab[3] * pa11 - g1 * g1 / re;
+    }
+    /* column i of W⁻¹ (v = e_i): z_i = 1/d_i, then the closed loop; entry (k, i) is
+     * DAQP's (REV(k), REV(i)), at offset k − i of packed row REV(k) */
+    for (i = 0; i < n; ++i) {
+        const casadi_real* ab = s->ab + 6 * i;
+        const casadi_real u = s->inv_d[i];
+        rinv[KN_RINV_ROW[KN_REV(i)]] = u;
+        x0 = ab[4] * u; x1 = ab[5] * u;
+        for (k = i + 1; k < n; ++k) {
+            const casadi_real* acl = s->Acl + 4 * k;
+            rinv[KN_RINV_ROW[KN_REV(k)] + k - i] = s->K[2 * k] * x0 + s->K[2 * k + 1] * x1;
+            t0 = acl[0] * x0 + acl[2] * x1;
+            x1 = acl[1] * x0 + acl[3] * x1;
+            x0 = t0;
+        }
+    }
+    return 0;
+}
+
+/* Put state row q (x_j, j = q/2 + 1, component q%2) into the QP as its last row: row
+ * q of M, e_cᵀ Φ(j, i+1) B_i for i < j, by the adjoint recursion. */
 static void kn_add_row(kn_slot* s, int q, int sense) {
-    const int n = KN_N, i = s->n_rows++;
-    memcpy(s->A + i * n, s->M + (KN_X(q / 2 + 1) + q % 2) * n, n * sizeof(c_float));
+    const int n = KN_N, i = s->n_rows++, j = q / 2 + 1;
+    c_float* row = s->A + i * n;
+    casadi_real l0 = q % 2 == 0, l1 = q % 2 == 1, t0;
+    int k;
+    for (k = j; k < n; ++k) row[KN_REV(k)] = 0.0;
+    for (k = j - 1; k >= 0; --k) {
+        const casadi_real* ab = s->ab + 6 * k;
+        row[KN_REV(k)] = l0 * ab[4] + l1 * ab[5];
+        t0 = ab[0] * l0 + ab[1] * l1;
+        l1 = ab[2] * l0 + ab[3] * l1;
+        l0 = t0;
+    }
     s->blower[n + i] = s->row_lower[q];
     s->bupper[n + i] = s->row_upper[q];
     s->sense[n + i] = sense;
@@ -106,44 +182,63 @@ static void kn_add_row(kn_slot* s, int q, int sense) {
 }
 
 /* Solve the QP of slot s with the rows added so far, from the working set in s->sense;
- * `factor`: the Hessian changed (else only rows were added). 0 on success. */
+ * `factor`: the linearisation changed (else only rows were added). 0 on success. */
 static int kn_daqp(kn_slot* s, int factor) {
     DAQPResult result;
-    int i, mask = UPDATE_M | UPDATE_d | UPDATE_sense;
-    if (factor) mask |= UPDATE_Rinv | UPDATE_v;
-    /* DAQP 0.5 keeps a diagonal Hessian's factor in RinvD and sets Rinv to NULL; a second
-     * diagonal Hessian in a row (m = 0 over the horizon: no tracking term) then writes
-     * through the NULL: give it its buffer back first */
-    if (factor && s->work.Rinv == NULL && s->work.RinvD != NULL) {
-        s->work.Rinv = s->work.RinvD;
-        s->work.RinvD = NULL;
+    DAQPWorkspace* work = &s->work;
+    int i;
+    s->qp.m = work->m = KN_N + s->n_rows;
+    if (factor) {
+        /* update_ldp's steps with Rinv from kn_factor instead of update_Rinv's */
+        if (kn_factor(s)) return 1;
+        for (i = 0; i < s->qp.m; ++i) work->sense[i] = s->sense[i];
+        update_M(work, UPDATE_Rinv);
+        normalize_M(work);
+        update_v(s->f, work, UPDATE_Rinv);
+        normalize_Rinv(work);
+        if (update_ldp(UPDATE_d, work) < 0) return 1;
+    } else if (update_ldp(UPDATE_M | UPDATE_d | UPDATE_sense, work) < 0) {
+        return 1;
     }
-    s->qp.m = s->work.m = KN_N + s->n_rows;
-    if (update_ldp(mask, &s->work) < 0) return 1;
-    reset_daqp_workspace(&s->work);
-    if (activate_constraints(&s->work) < 0) {  /* an over-determined warm start: start cold */
+    reset_daqp_workspace(work);
+    if (activate_constraints(work) < 0) {  /* an over-determined warm start: start cold */
         for (i = 0; i < s->qp.m; ++i) s->sense[i] = 0;
-        update_ldp(UPDATE_sense, &s->work);
-        reset_daqp_workspace(&s->work);
+        update_ldp(UPDATE_sense, work);
+        reset_daqp_workspace(work);
     }
     result.x = s->x;
     result.lam = s->lam;
-    daqp_solve(&result, &s->work);
+    daqp_solve(&result, work);
     /* the iteration limit is the tick's, over all runs: what is left for the next one */
-    s->settings.iter_limit -= s->work.iterations - 1;
+    s->settings.iter_limit -= work->iterations - 1;
     return result.exitflag == EXIT_OPTIMAL ? 0 : 1;
 }
 
-/* The state rows violated by the QP's solution go into the QP (0: none, it is solved). */
+/* The step of DAQP's solution, by the forward recursion of the continuity rows. */
+static void kn_expand(kn_slot* s) {
+    casadi_real a0, a1, u;
+    int k;
+    s->step[KN_X(0)] = s->m[KN_X(0)];
+    s->step[KN_X(0) + 1] = s->m[KN_X(0) + 1];
+    for (k = 0; k < KN_N; ++k) {
+        const casadi_real* ab = s->ab + 6 * k;
+        a0 = s->step[KN_X(k)]; a1 = s->step[KN_X(k) + 1];
+        u = s->x[KN_REV(k)];
+        s->step[KN_U(k)] = u;
+        s->step[KN_X(k + 1)] = ab[0] * a0 + ab[2] * a1 + ab[4] * u + s->c[2 * k];
+        s->step[KN_X(k + 1) + 1] = ab[1] * a0 + ab[3] * a1 + ab[5] * u + s->c[2 * k + 1];
+    }
+}
+
+/* The step of the QP's solution; the state rows it violates go into the QP (0: none,
+ * it is solved). */
 static int kn_add_violated(kn_slot* s) {
-    const int n = KN_N;
-    int q, j, added = 0;
-    c_float v;
+    int q, r, added = 0;
+    kn_expand(s);
     for (q = 0; q < KN_NG; ++q) {
-        const c_float* mq = s->M + (KN_X(q / 2 + 1) + q % 2) * n;
         if (s->in_qp[q]) continue;
-        for (j = 0, v = 0.0; j < n; ++j) v += mq[j] * s->x[j];
-        if (v > s->row_upper[q] + KN_PRIMAL_TOL || v < s->row_lower[q] - KN_PRIMAL_TOL) {
+        r = KN_X(q / 2 + 1) + q % 2;
+        if (s->step[r] > s->ub[r] + KN_PRIMAL_TOL || s->step[r] < s->lb[r] - KN_PRIMAL_TOL) {
             kn_add_row(s, q, 0);
             added = 1;
         }
@@ -154,9 +249,9 @@ static int kn_add_violated(kn_slot* s) {
 static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     const int n = KN_N, nr = KN_NR;
     const casadi_real *w_in = arg[0], *lam_w_in = arg[1], *lam_g_in = arg[2], *p_in = arg[3];
-    casadi_real *M = s->M, *T = s->T, *m = s->m;
-    int i, j, k, q, r, col, hi;
-    casadi_real v, a0, a1;
+    casadi_real *m = s->m, *y = s->y;
+    int i, k, q, r, col;
+    casadi_real v, a0, a1, t0;
 
     /* the linearisation */
     s->arg[0] = w_in; s->arg[1] = p_in;
@@ -164,60 +259,34 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     s->res[4] = s->lb; s->res[5] = s->ub;
     if (KN_LIN(s->arg, s->res, s->iw, s->w, 0)) return 1;
 
-    /* condensing: the rows of M and m, stage by stage */
-    memset(M, 0, sizeof(s->M));
-    m[KN_X(0)] = s->lb[KN_X(0)];          /* the measured state: fixed step */
+    /* m: the step with all inputs zero (the measured state's step is fixed) */
+    m[KN_X(0)] = s->lb[KN_X(0)];
     m[KN_X(0) + 1] = s->lb[KN_X(0) + 1];
     for (k = 0; k < n; ++k) {
-        const casadi_real* ab = s->ab + 6 * k;  /* A_k column-major, then B_k */
-        casadi_real *x0 = M + KN_X(k) * n, *x1 = x0 + n;
-        casadi_real *y0 = M + KN_X(k + 1) * n, *y1 = y0 + n;
-        M[KN_U(k) * n + k] = 1.0;
-        m[KN_U(k)] = 0.0;
-        for (j = 0; j < k; ++j) {
-            y0[j] = ab[0] * x0[j] + ab[2] * x1[j];
-            y1[j] = ab[1] * x0[j] + ab[3] * x1[j];
-        }
-        y0[k] = ab[4];
-        y1[k] = ab[5];
+        const casadi_real* ab = s->ab + 6 * k;
         a0 = m[KN_X(k)]; a1 = m[KN_X(k) + 1];
+        m[KN_U(k)] = 0.0;
         m[KN_X(k + 1)] = ab[0] * a0 + ab[2] * a1 + s->c[2 * k];
         m[KN_X(k + 1) + 1] = ab[1] * a0 + ab[3] * a1 + s->c[2 * k + 1];
     }
-/* leading columns of row r of M that may be non-zero */
-#define KN_HI(r) ((r) % 3 == 2 ? (r) / 3 + 1 : (r) / 3)
-    /* T = H M and y = H m + ∇f, H sparse (compressed columns) */
-    memset(T, 0, sizeof(s->T));
-    memcpy(s->y, s->grad, sizeof(s->y));
-    for (col = 0; col < nr; ++col) {
-        const casadi_real* mc = M + col * n;
-        hi = KN_HI(col);
-        for (q = KN_H_COLIND[col]; q < KN_H_COLIND[col + 1]; ++q) {
-            casadi_real h = s->hnz[q];
-            casadi_real* tr = T + KN_H_ROW[q] * n;
-            for (j = 0; j < hi; ++j) tr[j] += h * mc[j];
-            s->y[KN_H_ROW[q]] += h * m[col];
-        }
-    }
-    /* upper triangle of Mᵀ T (DAQP reads the upper triangle) and Mᵀ y */
-    memset(s->H, 0, sizeof(s->H));
-    memset(s->f, 0, sizeof(s->f));
-    for (r = 0; r < nr; ++r) {
-        const casadi_real *mr = M + r * n, *tr = T + r * n;
-        const int t_hi = KN_T_HI[r];  /* T's row r is zero from column t_hi on */
-        hi = KN_HI(r);
-        for (i = 0; i < hi; ++i) {
-            casadi_real mi = mr[i];
-            c_float* hrow = s->H + i * n;
-            for (j = i; j < t_hi; ++j) hrow[j] += mi * tr[j];
-            s->f[i] += mi * s->y[r];
-        }
+    /* the condensed gradient Mᵀ (H m + ∇f), by the adjoint recursion */
+    memcpy(y, s->grad, sizeof(s->y));
+    for (col = 0; col < nr; ++col)
+        for (q = KN_H_COLIND[col]; q < KN_H_COLIND[col + 1]; ++q)
+            y[KN_H_ROW[q]] += s->hnz[q] * m[col];
+    a0 = y[KN_X(n)]; a1 = y[KN_X(n) + 1];
+    for (k = n - 1; k >= 0; --k) {
+        const casadi_real* ab = s->ab + 6 * k;
+        s->f[KN_REV(k)] = y[KN_U(k)] + ab[4] * a0 + ab[5] * a1;
+        t0 = y[KN_X(k)] + ab[0] * a0 + ab[1] * a1;
+        a1 = y[KN_X(k) + 1] + ab[2] * a0 + ab[3] * a1;
+        a0 = t0;
     }
     /* the input bounds, and the state rows the warm start has active */
     for (k = 0; k < n; ++k) {
-        s->blower[k] = s->lb[KN_U(k)];
-        s->bupper[k] = s->ub[KN_U(k)];
-        s->sense[k] = kn_sense(lam_w_in[KN_WS_U[k]]);
+        s->blower[KN_REV(k)] = s->lb[KN_U(k)];
+        s->bupper[KN_REV(k)] = s->ub[KN_U(k)];
+        s->sense[KN_REV(k)] = kn_sense(lam_w_in[KN_WS_U[k]]);
     }
     s->n_rows = 0;
     for (q = 0; q < KN_NG; ++q) {
@@ -233,7 +302,7 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     /* DAQP on these; while its solution violates a state row, again with those rows
      * added (from the solution's working set). A relaxation's solution that satisfies
      * every row is the QP's solution. Rows only come in: at most 2N + 1 solves, and
-     * KN_ITER_LIMIT DAQP iterations in all. */
+     * KN_ITER_LIMIT DAQP iterations in all. The last check leaves the step in s->step. */
     s->settings.iter_limit = KN_ITER_LIMIT;
     if (kn_daqp(s, 1)) return 1;
     while (kn_add_violated(s)) {
@@ -242,17 +311,6 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
         if (kn_daqp(s, 0)) return 1;
     }
 
-    /* the step, by the forward recursion of the continuity rows */
-    s->step[KN_X(0)] = m[KN_X(0)];
-    s->step[KN_X(0) + 1] = m[KN_X(0) + 1];
-    for (k = 0; k < n; ++k) {
-        const casadi_real* ab = s->ab + 6 * k;
-        a0 = s->step[KN_X(k)]; a1 = s->step[KN_X(k) + 1];
-        s->step[KN_U(k)] = s->x[k];
-        s->step[KN_X(k + 1)] = ab[0] * a0 + ab[2] * a1 + ab[4] * s->x[k] + s->c[2 * k];
-        s->step[KN_X(k + 1) + 1] = ab[1] * a0 + ab[3] * a1 + ab[5] * s->x[k]
-                                   + s->c[2 * k + 1];
-    }
     /* the QP's largest residual: bounds of the step (the continuity rows hold by
      * construction, up to rounding) */
     s->violation = 0.0;
@@ -266,7 +324,7 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
 
     /* bound multipliers; the stationarity residual H Δw + ∇f + λ without the rows */
     memset(s->lam_x, 0, sizeof(s->lam_x));
-    for (k = 0; k < n; ++k) s->lam_x[KN_U(k)] = s->lam[k];
+    for (k = 0; k < n; ++k) s->lam_x[KN_U(k)] = s->lam[KN_REV(k)];
     for (i = 0; i < s->n_rows; ++i) {
         q = s->rows[i];
         s->lam_x[KN_X(q / 2 + 1) + q % 2] = s->lam[n + i];
