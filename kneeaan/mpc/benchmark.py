@@ -3,12 +3,13 @@
 A plant made from ``kneeaan.model.rk4_step`` (4 RK4 substeps per 2 ms tick) with the
 device's velocity estimate (differentiation + first-order 5 Hz low-pass, DESIGN §1.6) runs
 the paper's sinusoid under the MPC; the time of every ``MpcSolver.step`` call is measured
-around the Python call. The first solution is converged before the loop (DESIGN §5), so
-every timed tick is warm-started; by default the garbage collector is off during the loop,
-as in the controller process (DESIGN §4: no garbage collection in steady state). At evenly
-spaced ticks the instance and the MPC's plan are recorded; after the loop (so that IPOPT
-does not disturb the timed ticks' caches) each is solved to convergence with IPOPT: the
-relative sub-optimality of the MPC's plan and IPOPT's own solve time.
+around the Python call, with the horizon's parameters written into the solver's parameter
+buffers beforehand, as the control law does. The first solution is converged before the
+loop (DESIGN §5), so every timed tick is warm-started; by default the garbage collector is
+off during the loop, as in the controller process (DESIGN §4: no garbage collection in
+steady state). At evenly spaced ticks the instance and the MPC's plan are recorded; after
+the loop (so that IPOPT does not disturb the timed ticks' caches) each is solved to
+convergence with IPOPT: the relative sub-optimality of the MPC's plan and IPOPT's own solve time.
 """
 
 from __future__ import annotations
@@ -141,6 +142,11 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
     phase("loop")
     solver.step(theta_meas, theta_dot_meas, reference.theta(offsets), tau_h, mode_weight,
                 shift=False)  # converged before the loop starts
+    # the parameters go where the solver reads them, outside the timed call, as the
+    # control law's kernels write them (MpcSolver.parameter_buffers)
+    theta_ref_in, tau_h_in, mode_weight_in = solver.parameter_buffers
+    tau_h_in[:] = tau_h
+    mode_weight_in[:] = mode_weight
     if disable_gc:
         gc.collect()
         gc.disable()
@@ -148,8 +154,10 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
         for i in range(ticks):
             t = i * tick
             theta_ref = reference.theta(t + offsets)
+            theta_ref_in[:] = theta_ref
             t0 = perf()
-            result = solver.step(theta_meas, theta_dot_meas, theta_ref, tau_h, mode_weight)
+            result = solver.step(theta_meas, theta_dot_meas, theta_ref_in, tau_h_in,
+                                 mode_weight_in)
             solve_us[i] = (perf() - t0) * 1e-3
             if not result.ok:
                 failures += 1

@@ -12,21 +12,29 @@ Hessian (sparse), gradient, continuity Jacobian blocks and bounds are one genera
 function, the outputs of the step (``sqp.hard_outputs``: projection onto the box, soft
 layout, shift, diagnostics) another — nothing of the cost is re-typed, so a change of the
 cost carries over. Between them runs C (``condensed_daqp.c``, compiled into the same
-library): the condensing as a forward recursion over the intervals and a sparse product
-(numbers, not an N³ expression: the N = 100 library compiles like the N = 20 one), DAQP —
-a dual active-set solver for embedded MPC, called through its C API from casadi's static
-``libdaqpstat.a``, with a workspace allocated once per memory slot and the working set
-started from the multipliers given as input (the previous solution's active set: the same
-warm start as qrqp's) — first on the input bounds only and, only when that solution
-violates a state bound or the warm start has one active, on all 3N constraints; then the
-step by the forward recursion and the continuity multipliers by the backward recursion of
-the stationarity in the states. The outputs are the full primal–dual solution in the soft
-layout, interchangeable with the sparse step's (the exact-penalty check and the
-soft-bounded fallback, which stays qrqp, use them).
+library), all of it linear or quadratic in N, nothing N³ (the N = 100 library compiles
+like the N = 20 one): the affine part of the condensing and the condensed gradient by
+forward and adjoint recursions over the intervals; the condensed Hessian never formed —
+a Riccati recursion of the homogeneous problem factors it as ``H_c = Wᵀ W`` (``W`` lower
+triangular: the whitened feedback form ``d_k (Δu_k − K_k Δx_k)``), and ``W⁻¹`` (the closed
+loop driven by the whitened inputs, O(N²)) is, with the inputs in reverse order, the
+inverse Cholesky factor ``Rinv`` DAQP works with, handed to it in place of its own
+Cholesky and inverse of ``H_c`` (O(N³)); DAQP — a dual active-set solver for embedded
+MPC, called through its C API from casadi's static ``libdaqpstat.a``, with a workspace
+allocated once per memory slot and the working set started from the multipliers given as
+input (the previous solution's active set: the same warm start as qrqp's) — first on the
+input bounds and the state rows the warm start has active and, while its solution
+violates a state bound, again with those rows added (a row of the condensing matrix by
+the adjoint recursion); then the step by the forward recursion and the continuity
+multipliers by the backward recursion of the stationarity in the states. The outputs
+are the full primal–dual solution in the soft layout, interchangeable with the sparse
+step's (the exact-penalty check and the soft-bounded fallback, which stays qrqp, use
+them).
 
 Input bounds are DAQP's simple bounds, hence exact, and the outputs are projected onto
 the box as in ``kneeaan.mpc.sqp``. A failed DAQP solve (iteration limit, cycling,
-infeasible, a Hessian that is not positive definite) makes the step return non-zero.
+infeasible) or a Riccati pivot ``R_k + B_kᵀ P_{k+1} B_k`` that is not positive makes the
+step return non-zero.
 The step exists only compiled: without a C compiler the solver interprets the sparse step.
 """
 

@@ -7,15 +7,18 @@
  *     A_k Δx_k + B_k Δu_k − Δx_{k+1} = −c_k (checked when the code is generated);
  *   KN_FIN(w, p, Δw, λ bounds, λ continuity, QP residual) -> the step's outputs
  *     (kneeaan.mpc.sqp).
- * Between them: the numerical condensing Δw = M z + m (a forward recursion over the
- * intervals), the condensed Hessian Mᵀ H M and gradient Mᵀ (H m + ∇f) with H sparse,
- * DAQP (its C API, a workspace allocated once per memory slot, the working set started
- * from the multipliers given as input, i.e. from the previous solution's active set) on
- * the input bounds and the state rows active in that warm start, again with the rows its
- * solution violates added until none is; then the step by the forward recursion and the
- * multipliers of the continuity rows by the backward recursion of the stationarity in
- * the states. The prelude written by kneeaan.mpc.condensed defines the KN_* sizes, names
- * and index tables.
+ * Between them: the affine part m of Δw = M z + m and the condensed gradient
+ * Mᵀ (H m + ∇f) by forward and adjoint recursions over the intervals (H block-diagonal
+ * by interval: KN_HB, checked when the code is generated); the condensed Hessian Mᵀ H M
+ * is never formed: a Riccati recursion factors it and gives DAQP its inverse Cholesky
+ * factor Rinv directly (kn_factor, O(N²) instead of DAQP's O(N³) Cholesky and inverse),
+ * DAQP's variables being the inputs in reverse order; DAQP (its C API, a workspace
+ * allocated once per memory slot, the working set started from the multipliers given as
+ * input, i.e. from the previous solution's active set) on the input bounds and the state
+ * rows active in that warm start, again with the rows its solution violates added until
+ * none is; then the step by the forward recursion and the multipliers of the continuity
+ * rows by the backward recursion of the stationarity in the states. The prelude written
+ * by kneeaan.mpc.condensed defines the KN_* sizes, names and index tables.
  */
 #include <stdlib.h>
 #include <string.h>

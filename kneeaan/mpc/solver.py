@@ -115,6 +115,11 @@ class MpcResult(NamedTuple):
         return float(self.u_plan[k])
 
 
+#: builds an MpcResult from a tuple of its fields without the Python-level ``__new__`` of
+#: a NamedTuple (a tick builds one; the same object as ``MpcResult(*fields)``)
+_new_result = tuple.__new__
+
+
 class _Buffers(NamedTuple):
     w_new: np.ndarray
     lam_w_new: np.ndarray
@@ -240,6 +245,9 @@ class MpcSolver:
             handles.append(tuple(engine.prepare(name, cold_in, self._sets[t]) for t in (0, 1)))
             self._run[name] = handles
         self._hard = self._run[HARD]
+        # per set: its info and primal outputs (the hot path's lookups, bound once)
+        self._info = tuple(s.info for s in self._sets)
+        self._w_new = tuple(s.w_new for s in self._sets)
         self._rti = settings.max_iterations == 1
         self._violation_tol = settings.qp_violation_tol
         self._cold_restart_after = settings.cold_restart_after
@@ -367,34 +375,43 @@ class MpcSolver:
         if mode_weight is not self._p_mode_weight:
             self._p_mode_weight[:] = mode_weight
         t0 = perf_counter()
-        info = None  # the result set's info as Python floats, once read
         source = self._current
-        if source is None or self._ticks_since_good >= self._cold_restart_after:
+        if (self._rti and self._try_hard and source is not None
+                and self._ticks_since_good < self._cold_restart_after):
+            # the hot path, inlined: the hard QP, kept when it is the exact-penalty QP's;
+            # accepted and finite, it is an OK step (one iteration: converged by definition)
+            target = 1 - source
+            rc = self._hard[source][shift]()
+            info = self._info[target].tolist()  # Python floats: one conversion
+            if (rc == 0 and info[INFO_DUAL_RATIO] <= 1.0
+                    and info[INFO_QP_VIOLATION] <= self._violation_tol
+                    and math.isfinite(info[INFO_PROBE])):
+                solve_time = perf_counter() - t0
+                self._last = self._good_pending = (MpcStatus.OK, 1, solve_time, info)
+                self._last_result = None
+                self._current = target
+                self._ticks_since_good = 0
+                return self._w_new[target].item(2)
+            if rc == 0 and info[INFO_DUAL_RATIO] <= 1.0 \
+                    and info[INFO_QP_VIOLATION] <= self._violation_tol:
+                rc, iterations, converged = 0, 1, True  # accepted, not finite: reported
+            else:
+                rc, target = self._fallback(source, shift, SOFT)
+                iterations, converged = 1, True
+        elif source is None or self._ticks_since_good >= self._cold_restart_after:
             # after build/reset, or a warm start that failed cold_restart_after times in a
             # row; the cold solve overwrites set 0: until it succeeds there is no warm start
             self._good_result()  # keep the last good plan before its set is reused
             self._current = None
             rc, target, iterations, converged = self._cold_solve(theta, theta_dot)
-        elif self._rti:
-            # the hot path, inlined: the hard QP, kept when it is the exact-penalty QP's
-            target = 1 - source
-            if self._try_hard:
-                rc = self._hard[source][shift]()
-                info = self._sets[target].info.tolist()  # Python floats: one conversion
-                if not (rc == 0 and info[INFO_DUAL_RATIO] <= 1.0
-                        and info[INFO_QP_VIOLATION] <= self._violation_tol):
-                    rc, target = self._fallback(source, shift, SOFT)
-                    info = None
-            else:
-                rc, target = self._fallback(source, shift, SOFT)
+        elif self._rti:  # the plan uses slacks: the soft QP
+            rc, target = self._fallback(source, shift, SOFT)
             iterations, converged = 1, True
         else:
             rc, target, iterations, converged = self._warm_solve(source, shift)
         solve_time = perf_counter() - t0
 
-        out = self._sets[target]
-        if info is None:
-            info = out.info.tolist()
+        info = self._info[target].tolist()
         if rc != 0:
             status = MpcStatus.QP_FAILURE
         elif not math.isfinite(info[INFO_PROBE]):
@@ -409,9 +426,9 @@ class MpcSolver:
         self._last_result = None
         if status is MpcStatus.OK or status is MpcStatus.MAX_ITERATIONS:
             self._current = target
-            self._good_pending = (status, iterations, solve_time)
+            self._good_pending = self._last
             self._ticks_since_good = 0
-            return out.w_new.item(2)
+            return self._w_new[target].item(2)
         self._ticks_since_good += 1
         return math.nan
 
@@ -438,8 +455,9 @@ class MpcSolver:
         SolverError
             Before the first solve.
         """
-        if self._last_result is not None:
-            return self._last_result
+        result = self._last_result
+        if result is not None:
+            return result
         status, iterations, solve_time, info = self._last_solve()
         if status is MpcStatus.OK or status is MpcStatus.MAX_ITERATIONS:
             result = self._good_result()
@@ -450,16 +468,15 @@ class MpcSolver:
 
     def _good_result(self) -> MpcResult | None:
         """The last good solve's result (set ``_current``), built on first demand."""
-        if self._good_pending is not None:
-            status, iterations, solve_time = self._good_pending
+        pending = self._good_pending
+        if pending is not None:
             self._good_pending = None
-            out = self._sets[self._current]
-            info = out.info.tolist()
-            w = out.w_new.copy()
-            self._good = MpcResult(
+            status, iterations, solve_time, info = pending
+            w = self._w_new[self._current].copy()  # the result's own: sets are reused
+            self._good = _new_result(MpcResult, (
                 w.item(2), status, iterations, solve_time, info[INFO_COST],
                 w[0::STAGE], w[1::STAGE], w[2:self._u_end:STAGE], 0.0, self._dt_s,
-                info[INFO_MAX_SLACK], info[INFO_QP_VIOLATION])
+                info[INFO_MAX_SLACK], info[INFO_QP_VIOLATION]))
         return self._good
 
     def _cold_solve(self, theta: float, theta_dot: float) -> tuple[int, int, int, bool]:
