@@ -44,13 +44,15 @@ typedef struct {
     /* linearisation */
     casadi_real hnz[KN_NNZ_H], grad[KN_NR], ab[6 * KN_N], c[KN_NG], lb[KN_NR], ub[KN_NR];
     /* the affine part m of Δw = M z + m, H m + ∇f, and the Riccati factors per interval:
-     * feedback K_k, closed loop A_k + B_k K_k (column-major), 1/√(R_k + B_kᵀ P_{k+1} B_k) */
-    casadi_real m[KN_NR], y[KN_NR], K[2 * KN_N], Acl[4 * KN_N], inv_d[KN_N];
+     * feedback K_k, closed loop A_k + B_k K_k (column-major), 1/d_k with
+     * d_k² = R_k + B_kᵀ P_{k+1} B_k, and B_k / d_k */
+    casadi_real m[KN_NR], y[KN_NR], K[2 * KN_N], Acl[4 * KN_N], inv_d[KN_N], Bd[2 * KN_N];
     /* the QP for DAQP, inputs in reverse order (DAQP variable i is u_{N-1-i}): the input
-     * bounds, then the state rows in `rows` (in that order) */
-    c_float f[KN_N], A[KN_NG * KN_N], blower[KN_NC], bupper[KN_NC];
+     * bounds, then the state rows in `rows` (in that order), the first n_ldp of them
+     * already in DAQP's LDP */
+    c_float f[KN_N], blower[KN_NC], bupper[KN_NC];
     c_float row_lower[KN_NG], row_upper[KN_NG];
-    int sense[KN_NC], rows[KN_NG], n_rows, in_qp[KN_NG];
+    int sense[KN_NC], rows[KN_NG], n_rows, n_ldp, in_qp[KN_NG], zero_row[KN_NG];
     c_float x[KN_N], lam[KN_NC];
     DAQPProblem qp;
     DAQPWorkspace work;
@@ -72,29 +74,37 @@ static int kn_used[KN_MAX_MEM];
 static void kn_setup(kn_slot* s) {
     DAQPProblem* qp = &s->qp;
     c_float* H = (c_float*) calloc(KN_N * KN_N, sizeof(c_float));
+    c_float* A = (c_float*) calloc(KN_NG * KN_N, sizeof(c_float));
     int i;
-    if (!H) return;
+    if (!H || !A) {
+        free(H);
+        free(A);
+        return;
+    }
     daqp_default_settings(&s->settings);
     s->settings.primal_tol = KN_PRIMAL_TOL;
     s->settings.iter_limit = KN_ITER_LIMIT;
     /* a positive definite placeholder with every row: setup_daqp allocates for the
-     * largest QP (3N constraints); not diagonal, so that DAQP keeps a dense Rinv, which
-     * kn_factor overwrites on every solve */
+     * largest QP (3N constraints); not diagonal, so that DAQP keeps a dense Rinv. The
+     * LDP (Rinv, M, v, d, scaling) is then written by kn_factor and kn_row_ldp on every
+     * solve: H and A are never read again */
     for (i = 0; i < KN_N; ++i) H[i * KN_N + i] = 2.0;
     for (i = 0; i + 1 < KN_N; ++i) H[i * KN_N + i + 1] = 0.5;
-    for (i = 0; i < KN_NG; ++i) s->A[i * KN_N + i / 2] = 1.0;
+    for (i = 0; i < KN_NG; ++i) A[i * KN_N + i / 2] = 1.0;
     for (i = 0; i < KN_NC; ++i) {
         s->blower[i] = -DAQP_INF;
         s->bupper[i] = DAQP_INF;
     }
     qp->n = KN_N; qp->m = KN_NC; qp->ms = KN_N;
-    qp->H = H; qp->f = s->f; qp->A = s->A;
+    qp->H = H; qp->f = s->f; qp->A = A;
     qp->blower = s->blower; qp->bupper = s->bupper; qp->sense = s->sense;
     s->work.settings = &s->settings;
     s->work.bnb = NULL;
     s->ready = setup_daqp(qp, &s->work, NULL) >= 0 && s->work.Rinv != NULL;
-    qp->H = NULL;  /* never read again: Rinv comes from kn_factor */
+    qp->H = NULL;
+    qp->A = NULL;
     free(H);
+    free(A);
 }
 
 /* DAQP's working set from the signs of multipliers (casadi's convention: λ < 0 at a
@@ -111,15 +121,19 @@ static int kn_sense(casadi_real lam) {
  * (x_0 = 0, inputs z): ½ zᵀ H_c z = ½ Σ_k d_k² (z_k − K_k x_k)², so H_c = Wᵀ W with
  * (W z)_k = d_k (z_k − K_k x_k), lower triangular; W⁻¹ is the closed loop driven by v,
  * z_k = v_k / d_k + K_k x_k. With the inputs in reverse order W becomes upper triangular:
- * DAQP's R (H = Rᵀ R), and W⁻¹ its Rinv, written here into DAQP's packed rows — O(N²),
- * where DAQP's own Cholesky and inverse of H_c are O(N³). 0 on success, 1 if some
- * R_k + B_kᵀ P_{k+1} B_k is not positive (H_c not positive definite). */
+ * DAQP's R (H = Rᵀ R), and W⁻¹ its Rinv. Row REV(k) of Rinv is row k of W⁻¹,
+ * K_k Φcl(k, i+1) B_i / d_i for i < k (Φcl: the closed loop's transition), by the
+ * adjoint recursion. Written here with what DAQP's update_ldp would compute from it
+ * (update_v, normalize_Rinv and update_d on the bounds, in two passes over Rinv):
+ * O(N²), where DAQP's own Cholesky and inverse of H_c are O(N³). 0 on success, 1 if
+ * some d_k² is not positive (H_c not positive definite). */
 static int kn_factor(kn_slot* s) {
     const int n = KN_N;
-    c_float* rinv = s->work.Rinv;
-    casadi_real p00, p01, p11, pb0, pb1, re, g0, g1, k0, k1, x0, x1, t0;
+    DAQPWorkspace* work = &s->work;
+    c_float *rinv = work->Rinv, *v = work->v, *scaling = work->scaling;
+    casadi_real p00, p01, p11, pb0, pb1, re, g0, g1, k0, k1, l0, l1, t0, e, fa, sum;
     casadi_real pa00, pa01, pa10, pa11;
-    int k, i;
+    int k, i, a, j;
     p00 = KN_HV(9 * n); p01 = KN_HV(9 * n + 1); p11 = KN_HV(9 * n + 4);
     for (k = n - 1; k >= 0; --k) {
         const casadi_real* ab = s->ab + 6 * k;  /* A_k column-major, then B_k */
@@ -133,6 +147,8 @@ static int kn_factor(kn_slot* s) {
         k0 = -g0 / re; k1 = -g1 / re;
         s->K[2 * k] = k0; s->K[2 * k + 1] = k1;
         s->inv_d[k] = 1.0 / sqrt(re);
+        s->Bd[2 * k] = ab[4] * s->inv_d[k];
+        s->Bd[2 * k + 1] = ab[5] * s->inv_d[k];
         s->Acl[4 * k] = ab[0] + ab[4] * k0;
         s->Acl[4 * k + 1] = ab[1] + ab[5] * k0;
         s->Acl[4 * k + 2] = ab[2] + ab[4] * k1;
@@ -144,39 +160,81 @@ static int kn_factor(kn_slot* s) {
         p01 = KN_HV(t + 1) + ab[0] * pa01 + ab[1] * pa11 - g0 * g1 / re;
         p11 = KN_HV(t + 4) + ab[2] * pa01 + ab[3] * pa11 - g1 * g1 / re;
     }
-    /* column i of W⁻¹ (v = e_i): z_i = 1/d_i, then the closed loop; entry (k, i) is
-     * DAQP's (REV(k), REV(i)), at offset k − i of packed row REV(k) */
-    for (i = 0; i < n; ++i) {
-        const casadi_real* ab = s->ab + 6 * i;
-        const casadi_real u = s->inv_d[i];
-        rinv[KN_RINV_ROW[KN_REV(i)]] = u;
-        x0 = ab[4] * u; x1 = ab[5] * u;
-        for (k = i + 1; k < n; ++k) {
-            const casadi_real* acl = s->Acl + 4 * k;
-            rinv[KN_RINV_ROW[KN_REV(k)] + k - i] = s->K[2 * k] * x0 + s->K[2 * k + 1] * x1;
-            t0 = acl[0] * x0 + acl[2] * x1;
-            x1 = acl[1] * x0 + acl[3] * x1;
-            x0 = t0;
+    /* pass 1: the rows of Rinv, v = Rinvᵀ f and the rows' norms (DAQP's scaling) */
+    for (a = 0; a < n; ++a) v[a] = 0.0;
+    for (a = 0; a < n; ++a) {
+        c_float* row = rinv + KN_RINV_ROW[a];
+        k = KN_REV(a);
+        fa = s->f[a];
+        e = s->inv_d[k];
+        row[0] = e;
+        v[a] += fa * e;
+        sum = e * e;
+        l0 = s->K[2 * k]; l1 = s->K[2 * k + 1];
+        for (i = k - 1, j = 1; i >= 0; --i, ++j) {
+            const casadi_real *bd = s->Bd + 2 * i, *acl = s->Acl + 4 * i;
+            e = l0 * bd[0] + l1 * bd[1];
+            row[j] = e;
+            v[a + j] += fa * e;
+            sum += e * e;
+            t0 = l0 * acl[0] + l1 * acl[1];
+            l1 = l0 * acl[2] + l1 * acl[3];
+            l0 = t0;
         }
+        scaling[a] = 1.0 / sqrt(sum);
+    }
+    /* pass 2: the rows normalised, the bounds' d = b·scaling + Rinv v */
+    for (a = 0; a < n; ++a) {
+        c_float* row = rinv + KN_RINV_ROW[a];
+        const c_float sc = scaling[a];
+        for (j = 0, sum = 0.0; j < n - a; ++j) {
+            row[j] *= sc;
+            sum += row[j] * v[a + j];
+        }
+        work->dupper[a] = s->bupper[a] * sc + sum;
+        work->dlower[a] = s->blower[a] * sc + sum;
     }
     return 0;
 }
 
-/* Put state row q (x_j, j = q/2 + 1, component q%2) into the QP as its last row: row
- * q of M, e_cᵀ Φ(j, i+1) B_i for i < j, by the adjoint recursion. */
-static void kn_add_row(kn_slot* s, int q, int sense) {
-    const int n = KN_N, i = s->n_rows++, j = q / 2 + 1;
-    c_float* row = s->A + i * n;
-    casadi_real l0 = q % 2 == 0, l1 = q % 2 == 1, t0;
-    int k;
-    for (k = j; k < n; ++k) row[KN_REV(k)] = 0.0;
-    for (k = j - 1; k >= 0; --k) {
-        const casadi_real* ab = s->ab + 6 * k;
-        row[KN_REV(k)] = l0 * ab[4] + l1 * ab[5];
-        t0 = ab[0] * l0 + ab[1] * l1;
-        l1 = ab[2] * l0 + ab[3] * l1;
+/* State row r of the QP (q = rows[r]: x_j, j = q/2 + 1, component c = q%2) into DAQP's
+ * LDP: its row of M = A Rinv, the state's response to the whitened inputs,
+ * e_cᵀ Φcl(j, i+1) B_i / d_i for i < j, by the adjoint recursion; normalised (DAQP's
+ * normalize_M, a zero row ignored) and its d = b·scaling + M v. */
+static void kn_row_ldp(kn_slot* s, int r) {
+    const int n = KN_N, q = s->rows[r], jx = q / 2 + 1, ic = n + r;
+    DAQPWorkspace* work = &s->work;
+    c_float* row = work->M + r * n;
+    casadi_real l0 = q % 2 == 0, l1 = q % 2 == 1, t0, e, sum = 0.0, sc;
+    int i;
+    for (i = jx; i < n; ++i) row[KN_REV(i)] = 0.0;
+    for (i = jx - 1; i >= 0; --i) {
+        const casadi_real *bd = s->Bd + 2 * i, *acl = s->Acl + 4 * i;
+        e = l0 * bd[0] + l1 * bd[1];
+        row[KN_REV(i)] = e;
+        sum += e * e;
+        t0 = l0 * acl[0] + l1 * acl[1];
+        l1 = l0 * acl[2] + l1 * acl[3];
         l0 = t0;
     }
+    s->zero_row[r] = sum < s->settings.zero_tol;
+    if (s->zero_row[r]) {
+        work->sense[ic] = IMMUTABLE;
+        return;
+    }
+    sc = 1.0 / sqrt(sum);
+    work->scaling[ic] = sc;
+    for (i = 0, sum = 0.0; i < n; ++i) {
+        row[i] *= sc;
+        sum += row[i] * work->v[i];
+    }
+    work->dupper[ic] = s->bupper[ic] * sc + sum;
+    work->dlower[ic] = s->blower[ic] * sc + sum;
+}
+
+/* Put state row q into the QP as its last row (its LDP row follows in kn_daqp). */
+static void kn_add_row(kn_slot* s, int q, int sense) {
+    const int n = KN_N, i = s->n_rows++;
     s->blower[n + i] = s->row_lower[q];
     s->bupper[n + i] = s->row_upper[q];
     s->sense[n + i] = sense;
@@ -185,24 +243,30 @@ static void kn_add_row(kn_slot* s, int q, int sense) {
 }
 
 /* Solve the QP of slot s with the rows added so far, from the working set in s->sense;
- * `factor`: the linearisation changed (else only rows were added). 0 on success. */
+ * `factor`: the linearisation changed (else only rows were added). The LDP is written
+ * here as DAQP's update_ldp would (sense, Rinv, M, v, d, the check of the bounds), from
+ * the Riccati factors instead of a Cholesky factorisation. 0 on success. */
 static int kn_daqp(kn_slot* s, int factor) {
     DAQPResult result;
     DAQPWorkspace* work = &s->work;
     int i;
+    c_float diff;
     s->qp.m = work->m = KN_N + s->n_rows;
+    for (i = 0; i < s->qp.m; ++i) work->sense[i] = s->sense[i];
+    for (i = 0; i < s->n_ldp && !factor; ++i)  /* rows ignored before stay ignored */
+        if (s->zero_row[i]) work->sense[KN_N + i] = IMMUTABLE;
     if (factor) {
-        /* update_ldp's steps with Rinv from kn_factor instead of update_Rinv's */
         if (kn_factor(s)) return 1;
-        for (i = 0; i < s->qp.m; ++i) work->sense[i] = s->sense[i];
-        update_M(work, UPDATE_Rinv);
-        normalize_M(work);
-        update_v(s->f, work, UPDATE_Rinv);
-        normalize_Rinv(work);
-        if (update_ldp(UPDATE_d, work) < 0) return 1;
-    } else if (update_ldp(UPDATE_M | UPDATE_d | UPDATE_sense, work) < 0) {
-        return 1;
+        s->n_ldp = 0;
     }
+    for (; s->n_ldp < s->n_rows; ++s->n_ldp) kn_row_ldp(s, s->n_ldp);
+    for (i = 0; i < s->qp.m; ++i) {  /* update_ldp's check of the bounds */
+        if (work->sense[i] & IMMUTABLE) continue;
+        diff = s->bupper[i] - s->blower[i];
+        if (diff < -s->settings.primal_tol) return 1;  /* infeasible */
+        if (diff < s->settings.zero_tol) work->sense[i] |= ACTIVE + IMMUTABLE;
+    }
+    work->reuse_ind = 0;
     reset_daqp_workspace(work);
     if (activate_constraints(work) < 0) {  /* an over-determined warm start: start cold */
         for (i = 0; i < s->qp.m; ++i) s->sense[i] = 0;
