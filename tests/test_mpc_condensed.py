@@ -2,10 +2,11 @@
 
 Random instances with active torque and state bounds and human torques up to ±20 N·m
 (``tests/test_mpc_solver.random_instance``): the converged solver is within 1e-6 of
-IPOPT's objective, and one SQP iteration (the compiled glue: numerical condensing, DAQP's
-C API, expansion) gives the sparse qrqp iteration's step, multipliers and diagnostics, or
-a better step where qrqp stops short; the warm start of DAQP's working set does not change
-the solution.
+IPOPT's objective — at N = 20 and on a long horizon (N = 60), where the Riccati
+factorisation of the condensed Hessian replaces an O(N³) one — and one SQP iteration
+(the compiled glue: Riccati factors, DAQP's C API, expansion) gives the sparse qrqp
+iteration's step, multipliers and diagnostics, or a better step where qrqp stops short;
+the warm start of DAQP's working set does not change the solution.
 """
 
 
@@ -30,28 +31,40 @@ N = 20
 CONVERGED = MpcSettings(intervals=N, max_iterations=60, qp_solver="daqp")
 
 
-def test_converged_condensed_solver_is_within_1e6_of_ipopt(mpc_solver):
-    solver = mpc_solver(CONVERGED, S1)
-    reference = ReferenceSolver(CONVERGED, S1)
-    rng = np.random.default_rng(16)
+def _check_against_ipopt(solver, settings, seed: int, instances: int) -> None:
+    """Converged solves of random instances within 1e-6 of IPOPT's objective, with torque
+    and state bounds active in at least 3 of them each."""
+    reference = ReferenceSolver(settings, S1)
+    rng = np.random.default_rng(seed)
     active_tau = active_state = 0
-    for _ in range(30):
-        inst = random_instance(rng, CONVERGED)
+    for _ in range(instances):
+        inst = random_instance(rng, settings)
         solver.reset()
         mine = solver.step(*inst)
         truth = reference.solve(*inst)
         assert truth.success
         assert mine.status is MpcStatus.OK, mine.status
-        check_bounds(mine, CONVERGED)
+        check_bounds(mine, settings)
         objective = reference.objective_of_plan(mine.u_plan, *inst)
         assert (objective - truth.objective) / abs(truth.objective) <= 1e-6
         active_tau += np.any(np.abs(np.abs(truth.u_plan) - 25.0) < 1e-6)
-        lo, hi = CONVERGED.theta_bounds
-        dlo, dhi = CONVERGED.theta_dot_bounds
+        lo, hi = settings.theta_bounds
+        dlo, dhi = settings.theta_dot_bounds
         th, thd = truth.predicted_theta[1:], truth.predicted_theta_dot[1:]
         active_state += max(np.max(lo - th), np.max(th - hi), np.max(dlo - thd),
                             np.max(thd - dhi)) > -1e-6
     assert active_tau >= 3 and active_state >= 3, (active_tau, active_state)
+
+
+def test_converged_condensed_solver_is_within_1e6_of_ipopt(mpc_solver):
+    _check_against_ipopt(mpc_solver(CONVERGED, S1), CONVERGED, 16, 30)
+
+
+def test_long_horizon_condensed_solver_is_within_1e6_of_ipopt(mpc_solver):
+    """N = 60 over 0.3 s: the horizon where the condensed Hessian's O(N³) factorisation
+    was slower than the sparse QP, now factored by the Riccati recursion."""
+    settings = MpcSettings(intervals=60, horizon_s=0.3, max_iterations=60, qp_solver="daqp")
+    _check_against_ipopt(mpc_solver(settings, S1), settings, 61, 15)
 
 
 @pytest.fixture(scope="module")
@@ -188,17 +201,27 @@ def test_glue_refuses_a_problem_it_does_not_condense():
         build_condensed_hard_step(broken, settings, "broken", max_iter=10)
 
 
-def test_auto_takes_the_condensed_qp_for_short_horizons_only():
-    """``qp_solver = "auto"`` (the default): DAQP up to N = 40, where it is faster, the
-    sparse qrqp QP beyond (the condensed QP's cost grows as N³); explicit choices stand."""
-    from kneeaan.mpc.settings import DAQP_MAX_INTERVALS
+def test_glue_refuses_a_hessian_that_couples_two_intervals():
+    """The Riccati factorisation needs the Hessian block-diagonal by interval: a cost term
+    coupling θ_1 and θ_2 is refused when the code is generated."""
+    settings = MpcSettings(intervals=4, horizon_s=0.04)
+    ocp = build_ocp(OcpStructure.from_settings(settings))
+    coupled = ca.vertcat(ocp.residuals, ocp.w[5] - ocp.w[10])
+    broken = ocp.__class__(**{**ocp.__dict__, "residuals": coupled,
+                              "residual_weights": ca.vertcat(ocp.residual_weights, 1.0)})
+    with pytest.raises(SolverError, match="couples two intervals"):
+        build_condensed_hard_step(broken, settings, "broken", max_iter=10)
 
+
+def test_auto_takes_the_condensed_qp_at_every_horizon():
+    """``qp_solver = "auto"`` (the default): DAQP at every N (with the Riccati factors it
+    is faster than the sparse qrqp QP at N = 20, 100 and 200, docs/performance.md);
+    explicit choices stand."""
     assert MpcSettings().qp_solver == "auto"
-    assert MpcSettings(intervals=20).hard_qp_solver == "daqp"
-    assert MpcSettings(intervals=DAQP_MAX_INTERVALS).hard_qp_solver == "daqp"
-    assert MpcSettings(intervals=DAQP_MAX_INTERVALS + 1).hard_qp_solver == "qrqp"
-    assert MpcSettings(intervals=100, qp_solver="daqp").hard_qp_solver == "daqp"
+    for n in (2, 20, 100, 400):
+        assert MpcSettings(intervals=n).hard_qp_solver == "daqp"
     assert MpcSettings(intervals=20, qp_solver="qrqp").hard_qp_solver == "qrqp"
+    assert MpcSettings(intervals=100, qp_solver="qrqp").hard_qp_solver == "qrqp"
 
 
 def test_auto_takes_the_sparse_qp_when_casadi_ships_no_daqp(monkeypatch):

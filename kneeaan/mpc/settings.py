@@ -11,12 +11,6 @@ from pydantic import Field, field_validator, model_validator
 from kneeaan.config import FrozenModel
 
 TorqueReference = Literal["zero", "gravity", "need"]
-#: Largest N for which ``qp_solver = "auto"`` takes the condensed QP (DAQP): measured, the
-#: condensed step is faster than the sparse one at N = 20 and 3.5× slower at N = 100
-#: (docs/performance.md).
-DAQP_MAX_INTERVALS = 40
-
-
 @functools.cache
 def casadi_daqp_files() -> tuple[Path, Path] | None:
     """``(include directory, libdaqpstat.a)`` of the DAQP the installed casadi ships (the
@@ -89,9 +83,9 @@ class MpcSettings(FrozenModel):
         "it to the N inputs and solves it with DAQP, a dual active-set solver for embedded "
         "MPC, through its C API (kneeaan.mpc.condensed); 'qrqp' (the solver before issue "
         "16) solves the sparse multiple-shooting QP with casadi's qrqp (kneeaan.mpc.sqp); "
-        "'auto': daqp up to DAQP_MAX_INTERVALS intervals, qrqp beyond (the condensed QP's "
-        "cost grows as N³, the sparse one's as N). Same QP; the soft-bounded fallback is "
-        "qrqp's with both (docs/mpc.md)")
+        "'auto': daqp when casadi ships DAQP (measured faster at every N tried, 20 to 200: "
+        "its condensed Hessian is factored by a Riccati recursion, docs/performance.md), "
+        "else qrqp. Same QP; the soft-bounded fallback is qrqp's with both (docs/mpc.md)")
     qp_dual_inf_tol: float = Field(1e-6, gt=0, description="qrqp dual_inf_tol")
     qp_constr_viol_tol: float = Field(
         1e-12, gt=0, description="qrqp constr_viol_tol; its ratio to qp_dual_inf_tol is how "
@@ -136,12 +130,11 @@ class MpcSettings(FrozenModel):
 
     @property
     def hard_qp_solver(self) -> str:
-        """The QP solver of the hard-bounded iteration, ``"qrqp"`` or ``"daqp"`` (``auto``
-        resolved by the horizon)."""
+        """The QP solver of the hard-bounded iteration, ``"qrqp"`` or ``"daqp"`` (``auto``:
+        daqp when the installed casadi ships DAQP)."""
         if self.qp_solver != "auto":
             return self.qp_solver
-        short = self.intervals <= DAQP_MAX_INTERVALS
-        return "daqp" if short and casadi_daqp_files() is not None else "qrqp"
+        return "daqp" if casadi_daqp_files() is not None else "qrqp"
 
     @property
     def dt_s(self) -> float:
