@@ -100,7 +100,9 @@ static void kn_setup(kn_slot* s) {
     qp->blower = s->blower; qp->bupper = s->bupper; qp->sense = s->sense;
     s->work.settings = &s->settings;
     s->work.bnb = NULL;
-    s->ready = setup_daqp(qp, &s->work, NULL) >= 0 && s->work.Rinv != NULL;
+    /* the buffers kn_factor and kn_row_ldp write (a dense Rinv, v, M, scaling) */
+    s->ready = setup_daqp(qp, &s->work, NULL) >= 0 && s->work.Rinv != NULL
+               && s->work.v != NULL && s->work.M != NULL && s->work.scaling != NULL;
     qp->H = NULL;
     qp->A = NULL;
     free(H);

@@ -392,12 +392,10 @@ class MpcSolver:
                 self._current = target
                 self._ticks_since_good = 0
                 return self._w_new[target].item(2)
-            if rc == 0 and info[INFO_DUAL_RATIO] <= 1.0 \
-                    and info[INFO_QP_VIOLATION] <= self._violation_tol:
-                rc, iterations, converged = 0, 1, True  # accepted, not finite: reported
-            else:
+            if not (rc == 0 and info[INFO_DUAL_RATIO] <= 1.0
+                    and info[INFO_QP_VIOLATION] <= self._violation_tol):
                 rc, target = self._fallback(source, shift, SOFT)
-                iterations, converged = 1, True
+            iterations, converged = 1, True  # (accepted but not finite: reported below)
         elif source is None or self._ticks_since_good >= self._cold_restart_after:
             # after build/reset, or a warm start that failed cold_restart_after times in a
             # row; the cold solve overwrites set 0: until it succeeds there is no warm start
