@@ -12,21 +12,29 @@ Hessian (sparse), gradient, continuity Jacobian blocks and bounds are one genera
 function, the outputs of the step (``sqp.hard_outputs``: projection onto the box, soft
 layout, shift, diagnostics) another — nothing of the cost is re-typed, so a change of the
 cost carries over. Between them runs C (``condensed_daqp.c``, compiled into the same
-library): the condensing as a forward recursion over the intervals and a sparse product
-(numbers, not an N³ expression: the N = 100 library compiles like the N = 20 one), DAQP —
-a dual active-set solver for embedded MPC, called through its C API from casadi's static
-``libdaqpstat.a``, with a workspace allocated once per memory slot and the working set
-started from the multipliers given as input (the previous solution's active set: the same
-warm start as qrqp's) — first on the input bounds only and, only when that solution
-violates a state bound or the warm start has one active, on all 3N constraints; then the
-step by the forward recursion and the continuity multipliers by the backward recursion of
-the stationarity in the states. The outputs are the full primal–dual solution in the soft
-layout, interchangeable with the sparse step's (the exact-penalty check and the
-soft-bounded fallback, which stays qrqp, use them).
+library), all of it linear or quadratic in N, nothing N³ (the N = 100 library compiles
+like the N = 20 one): the affine part of the condensing and the condensed gradient by
+forward and adjoint recursions over the intervals; the condensed Hessian never formed —
+a Riccati recursion of the homogeneous problem factors it as ``H_c = Wᵀ W`` (``W`` lower
+triangular: the whitened feedback form ``d_k (Δu_k − K_k Δx_k)``), and ``W⁻¹`` (the closed
+loop driven by the whitened inputs, O(N²)) is, with the inputs in reverse order, the
+inverse Cholesky factor ``Rinv`` DAQP works with, handed to it in place of its own
+Cholesky and inverse of ``H_c`` (O(N³)); DAQP — a dual active-set solver for embedded
+MPC, called through its C API from casadi's static ``libdaqpstat.a``, with a workspace
+allocated once per memory slot and the working set started from the multipliers given as
+input (the previous solution's active set: the same warm start as qrqp's) — first on the
+input bounds and the state rows the warm start has active and, while its solution
+violates a state bound, again with those rows added (a row of the condensing matrix by
+the adjoint recursion); then the step by the forward recursion and the continuity
+multipliers by the backward recursion of the stationarity in the states. The outputs
+are the full primal–dual solution in the soft layout, interchangeable with the sparse
+step's (the exact-penalty check and the soft-bounded fallback, which stays qrqp, use
+them).
 
 Input bounds are DAQP's simple bounds, hence exact, and the outputs are projected onto
 the box as in ``kneeaan.mpc.sqp``. A failed DAQP solve (iteration limit, cycling,
-infeasible, a Hessian that is not positive definite) makes the step return non-zero.
+infeasible) or a Riccati pivot ``R_k + B_kᵀ P_{k+1} B_k`` that is not positive makes the
+step return non-zero.
 The step exists only compiled: without a C compiler the solver interprets the sparse step.
 """
 
@@ -89,6 +97,32 @@ def _check_continuity_structure(lin, n: int) -> None:
             raise SolverError("condensed QP: a continuity row is not F(x_k, u_k) − x_{k+1}")
 
 
+def _stage_blocks(hess: ca.Sparsity, n: int) -> list[int]:
+    """Where the glue's Riccati recursion finds H: for each interval k the 3 × 3 block of
+    ``[θ_k, θ̇_k, u_k]`` (row-major), then the 2 × 2 block of ``x_N``, as indices of H's
+    nonzeros (−1: structurally zero). H must have no other nonzero (no coupling of two
+    intervals): else refused."""
+    nz = {}
+    colind, rows = hess.colind(), hess.row()
+    for col in range(hess.size2()):
+        for q in range(colind[col], colind[col + 1]):
+            nz[(rows[q], col)] = q
+    table, covered = [], set()
+    for k in range(n + 1):
+        base, size = 3 * k, 3 if k < n else 2
+        for i in range(3):
+            for j in range(3):
+                inside = i < size and j < size
+                key = (base + i, base + j)
+                table.append(nz.get(key, -1) if inside else -1)
+                if inside:
+                    covered.add(key)
+    if not set(nz) <= covered:
+        raise SolverError("condensed QP: the Hessian couples two intervals (the Riccati "
+                          "factorisation needs it block-diagonal by interval)")
+    return table
+
+
 def _c_array(kind: str, name: str, values) -> str:
     body = ", ".join(str(int(v)) for v in values) or "0"
     return f"static const {kind} {name}[] = {{{body}}};"
@@ -121,13 +155,8 @@ def build_condensed_hard_step(ocp: Ocp, settings, name: str, *,
                          list(OUTPUT_NAMES))
     hess = lin.hess.sparsity()
     u_warm = [STAGE * k + 2 for k in range(n)]
-    # columns of M that may be non-zero in row r: x_k depends on u_0..u_{k-1}, u_k on u_k
-    m_hi = [r // 3 + 1 if r % 3 == 2 else r // 3 for r in range(n_red)]
     colind, rows = hess.colind(), hess.row()
-    t_hi = [0] * n_red  # row r of H·M is zero from this column on
-    for col in range(n_red):
-        for r in rows[colind[col]:colind[col + 1]]:
-            t_hi[r] = max(t_hi[r], m_hi[col])
+    rinv_rows = [a * n - a * (a - 1) // 2 for a in range(n)]  # DAQP's packed Rinv rows
     lower_rows = [G_STAGE * (j - 1) + 2 + 2 * i for j in range(1, n + 1) for i in (0, 1)]
     prelude = "\n".join([
         f"#define KN_FN {name}",
@@ -145,7 +174,8 @@ def build_condensed_hard_step(ocp: Ocp, settings, name: str, *,
         f"#define KN_SZ_W {max(linearise.sz_w(), finish.sz_w())}",
         _c_array("int", "KN_H_COLIND", colind),
         _c_array("int", "KN_H_ROW", rows),
-        _c_array("int", "KN_T_HI", t_hi),
+        _c_array("int", "KN_HB", _stage_blocks(hess, n)),
+        _c_array("int", "KN_RINV_ROW", rinv_rows),
         _c_array("int", "KN_WS_U", u_warm),
         _c_array("int", "KN_WS_XLO", lower_rows),
         _c_array("int", "KN_WS_XUP", [r + 1 for r in lower_rows]),

@@ -7,15 +7,18 @@
  *     A_k Δx_k + B_k Δu_k − Δx_{k+1} = −c_k (checked when the code is generated);
  *   KN_FIN(w, p, Δw, λ bounds, λ continuity, QP residual) -> the step's outputs
  *     (kneeaan.mpc.sqp).
- * Between them: the numerical condensing Δw = M z + m (a forward recursion over the
- * intervals), the condensed Hessian Mᵀ H M and gradient Mᵀ (H m + ∇f) with H sparse,
- * DAQP (its C API, a workspace allocated once per memory slot, the working set started
- * from the multipliers given as input, i.e. from the previous solution's active set) on
- * the input bounds and the state rows active in that warm start, again with the rows its
- * solution violates added until none is; then the step by the forward recursion and the
- * multipliers of the continuity rows by the backward recursion of the stationarity in
- * the states. The prelude written by kneeaan.mpc.condensed defines the KN_* sizes, names
- * and index tables.
+ * Between them: the affine part m of Δw = M z + m and the condensed gradient
+ * Mᵀ (H m + ∇f) by forward and adjoint recursions over the intervals (H block-diagonal
+ * by interval: KN_HB, checked when the code is generated); the condensed Hessian Mᵀ H M
+ * is never formed: a Riccati recursion factors it and gives DAQP its inverse Cholesky
+ * factor Rinv directly (kn_factor, O(N²) instead of DAQP's O(N³) Cholesky and inverse),
+ * DAQP's variables being the inputs in reverse order; DAQP (its C API, a workspace
+ * allocated once per memory slot, the working set started from the multipliers given as
+ * input, i.e. from the previous solution's active set) on the input bounds and the state
+ * rows active in that warm start, again with the rows its solution violates added until
+ * none is; then the step by the forward recursion and the multipliers of the continuity
+ * rows by the backward recursion of the stationarity in the states. The prelude written
+ * by kneeaan.mpc.condensed defines the KN_* sizes, names and index tables.
  */
 #include <stdlib.h>
 #include <string.h>
@@ -40,12 +43,16 @@ int KN_FIN(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_re
 typedef struct {
     /* linearisation */
     casadi_real hnz[KN_NNZ_H], grad[KN_NR], ab[6 * KN_N], c[KN_NG], lb[KN_NR], ub[KN_NR];
-    /* condensing */
-    casadi_real M[KN_NR * KN_N], m[KN_NR], T[KN_NR * KN_N], y[KN_NR];
-    /* the QP for DAQP: the input bounds, then the state rows in `rows` (in that order) */
-    c_float H[KN_N * KN_N], f[KN_N], A[KN_NG * KN_N], blower[KN_NC], bupper[KN_NC];
+    /* the affine part m of Δw = M z + m, H m + ∇f, and the Riccati factors per interval:
+     * feedback K_k, closed loop A_k + B_k K_k (column-major), 1/d_k with
+     * d_k² = R_k + B_kᵀ P_{k+1} B_k, and B_k / d_k */
+    casadi_real m[KN_NR], y[KN_NR], K[2 * KN_N], Acl[4 * KN_N], inv_d[KN_N], Bd[2 * KN_N];
+    /* the QP for DAQP, inputs in reverse order (DAQP variable i is u_{N-1-i}): the input
+     * bounds, then the state rows in `rows` (in that order), the first n_ldp of them
+     * already in DAQP's LDP */
+    c_float f[KN_N], blower[KN_NC], bupper[KN_NC];
     c_float row_lower[KN_NG], row_upper[KN_NG];
-    int sense[KN_NC], rows[KN_NG], n_rows, in_qp[KN_NG];
+    int sense[KN_NC], rows[KN_NG], n_rows, n_ldp, in_qp[KN_NG], zero_row[KN_NG];
     c_float x[KN_N], lam[KN_NC];
     DAQPProblem qp;
     DAQPWorkspace work;
@@ -66,26 +73,40 @@ static int kn_used[KN_MAX_MEM];
 
 static void kn_setup(kn_slot* s) {
     DAQPProblem* qp = &s->qp;
+    c_float* H = (c_float*) calloc(KN_N * KN_N, sizeof(c_float));
+    c_float* A = (c_float*) calloc(KN_NG * KN_N, sizeof(c_float));
     int i;
+    if (!H || !A) {
+        free(H);
+        free(A);
+        return;
+    }
     daqp_default_settings(&s->settings);
     s->settings.primal_tol = KN_PRIMAL_TOL;
     s->settings.iter_limit = KN_ITER_LIMIT;
     /* a positive definite placeholder with every row: setup_daqp allocates for the
-     * largest QP (3N constraints) and forms its LDP once */
-    /* not diagonal: see kn_daqp */
-    for (i = 0; i < KN_N; ++i) s->H[i * KN_N + i] = 2.0;
-    for (i = 0; i + 1 < KN_N; ++i) s->H[i * KN_N + i + 1] = 0.5;
-    for (i = 0; i < KN_NG; ++i) s->A[i * KN_N + i / 2] = 1.0;
+     * largest QP (3N constraints); not diagonal, so that DAQP keeps a dense Rinv. The
+     * LDP (Rinv, M, v, d, scaling) is then written by kn_factor and kn_row_ldp on every
+     * solve: H and A are never read again */
+    for (i = 0; i < KN_N; ++i) H[i * KN_N + i] = 2.0;
+    for (i = 0; i + 1 < KN_N; ++i) H[i * KN_N + i + 1] = 0.5;
+    for (i = 0; i < KN_NG; ++i) A[i * KN_N + i / 2] = 1.0;
     for (i = 0; i < KN_NC; ++i) {
         s->blower[i] = -DAQP_INF;
         s->bupper[i] = DAQP_INF;
     }
     qp->n = KN_N; qp->m = KN_NC; qp->ms = KN_N;
-    qp->H = s->H; qp->f = s->f; qp->A = s->A;
+    qp->H = H; qp->f = s->f; qp->A = A;
     qp->blower = s->blower; qp->bupper = s->bupper; qp->sense = s->sense;
     s->work.settings = &s->settings;
     s->work.bnb = NULL;
-    s->ready = setup_daqp(qp, &s->work, NULL) >= 0;
+    /* the buffers kn_factor and kn_row_ldp write (a dense Rinv, v, M, scaling) */
+    s->ready = setup_daqp(qp, &s->work, NULL) >= 0 && s->work.Rinv != NULL
+               && s->work.v != NULL && s->work.M != NULL && s->work.scaling != NULL;
+    qp->H = NULL;
+    qp->A = NULL;
+    free(H);
+    free(A);
 }
 
 /* DAQP's working set from the signs of multipliers (casadi's convention: λ < 0 at a
@@ -94,10 +115,128 @@ static int kn_sense(casadi_real lam) {
     return lam < 0 ? (ACTIVE | LOWER) : (lam > 0 ? ACTIVE : 0);
 }
 
-/* Put state row q (x_{q/2+1}, component q%2) into the QP as its last row. */
+#define KN_REV(k) (KN_N - 1 - (k))  /* DAQP's variable of u_k, and u of DAQP's k */
+/* entry t of H by the stage-block table (KN_HB: -1 where H is structurally zero) */
+#define KN_HV(t) (KN_HB[t] < 0 ? 0.0 : s->hnz[KN_HB[t]])
+
+/* The condensed Hessian's factor by the Riccati recursion of the homogeneous problem
+ * (x_0 = 0, inputs z): ½ zᵀ H_c z = ½ Σ_k d_k² (z_k − K_k x_k)², so H_c = Wᵀ W with
+ * (W z)_k = d_k (z_k − K_k x_k), lower triangular; W⁻¹ is the closed loop driven by v,
+ * z_k = v_k / d_k + K_k x_k. With the inputs in reverse order W becomes upper triangular:
+ * DAQP's R (H = Rᵀ R), and W⁻¹ its Rinv. Row REV(k) of Rinv is row k of W⁻¹,
+ * K_k Φcl(k, i+1) B_i / d_i for i < k (Φcl: the closed loop's transition), by the
+ * adjoint recursion. Written here with what DAQP's update_ldp would compute from it
+ * (update_v, normalize_Rinv and update_d on the bounds, in two passes over Rinv):
+ * O(N²), where DAQP's own Cholesky and inverse of H_c are O(N³). 0 on success, 1 if
+ * some d_k² is not positive (H_c not positive definite). */
+static int kn_factor(kn_slot* s) {
+    const int n = KN_N;
+    DAQPWorkspace* work = &s->work;
+    c_float *rinv = work->Rinv, *v = work->v, *scaling = work->scaling;
+    casadi_real p00, p01, p11, pb0, pb1, re, g0, g1, k0, k1, l0, l1, t0, e, fa, sum;
+    casadi_real pa00, pa01, pa10, pa11;
+    int k, i, a, j;
+    p00 = KN_HV(9 * n); p01 = KN_HV(9 * n + 1); p11 = KN_HV(9 * n + 4);
+    for (k = n - 1; k >= 0; --k) {
+        const casadi_real* ab = s->ab + 6 * k;  /* A_k column-major, then B_k */
+        const int t = 9 * k;                     /* block [θ_k, θ̇_k, u_k]² of H */
+        pb0 = p00 * ab[4] + p01 * ab[5];
+        pb1 = p01 * ab[4] + p11 * ab[5];
+        re = KN_HV(t + 8) + ab[4] * pb0 + ab[5] * pb1;
+        if (!(re > 0.0 && re < INFINITY)) return 1;
+        g0 = KN_HV(t + 2) + ab[0] * pb0 + ab[1] * pb1;
+        g1 = KN_HV(t + 5) + ab[2] * pb0 + ab[3] * pb1;
+        k0 = -g0 / re; k1 = -g1 / re;
+        s->K[2 * k] = k0; s->K[2 * k + 1] = k1;
+        s->inv_d[k] = 1.0 / sqrt(re);
+        s->Bd[2 * k] = ab[4] * s->inv_d[k];
+        s->Bd[2 * k + 1] = ab[5] * s->inv_d[k];
+        s->Acl[4 * k] = ab[0] + ab[4] * k0;
+        s->Acl[4 * k + 1] = ab[1] + ab[5] * k0;
+        s->Acl[4 * k + 2] = ab[2] + ab[4] * k1;
+        s->Acl[4 * k + 3] = ab[3] + ab[5] * k1;
+        if (k == 0) break;  /* P_0 is not needed: x_0 is fixed */
+        pa00 = p00 * ab[0] + p01 * ab[1]; pa10 = p01 * ab[0] + p11 * ab[1];
+        pa01 = p00 * ab[2] + p01 * ab[3]; pa11 = p01 * ab[2] + p11 * ab[3];
+        p00 = KN_HV(t) + ab[0] * pa00 + ab[1] * pa10 - g0 * g0 / re;
+        p01 = KN_HV(t + 1) + ab[0] * pa01 + ab[1] * pa11 - g0 * g1 / re;
+        p11 = KN_HV(t + 4) + ab[2] * pa01 + ab[3] * pa11 - g1 * g1 / re;
+    }
+    /* pass 1: the rows of Rinv, v = Rinvᵀ f and the rows' norms (DAQP's scaling) */
+    for (a = 0; a < n; ++a) v[a] = 0.0;
+    for (a = 0; a < n; ++a) {
+        c_float* row = rinv + KN_RINV_ROW[a];
+        k = KN_REV(a);
+        fa = s->f[a];
+        e = s->inv_d[k];
+        row[0] = e;
+        v[a] += fa * e;
+        sum = e * e;
+        l0 = s->K[2 * k]; l1 = s->K[2 * k + 1];
+        for (i = k - 1, j = 1; i >= 0; --i, ++j) {
+            const casadi_real *bd = s->Bd + 2 * i, *acl = s->Acl + 4 * i;
+            e = l0 * bd[0] + l1 * bd[1];
+            row[j] = e;
+            v[a + j] += fa * e;
+            sum += e * e;
+            t0 = l0 * acl[0] + l1 * acl[1];
+            l1 = l0 * acl[2] + l1 * acl[3];
+            l0 = t0;
+        }
+        scaling[a] = 1.0 / sqrt(sum);
+    }
+    /* pass 2: the rows normalised, the bounds' d = b·scaling + Rinv v */
+    for (a = 0; a < n; ++a) {
+        c_float* row = rinv + KN_RINV_ROW[a];
+        const c_float sc = scaling[a];
+        for (j = 0, sum = 0.0; j < n - a; ++j) {
+            row[j] *= sc;
+            sum += row[j] * v[a + j];
+        }
+        work->dupper[a] = s->bupper[a] * sc + sum;
+        work->dlower[a] = s->blower[a] * sc + sum;
+    }
+    return 0;
+}
+
+/* State row r of the QP (q = rows[r]: x_j, j = q/2 + 1, component c = q%2) into DAQP's
+ * LDP: its row of M = A Rinv, the state's response to the whitened inputs,
+ * e_cᵀ Φcl(j, i+1) B_i / d_i for i < j, by the adjoint recursion; normalised (DAQP's
+ * normalize_M, a zero row ignored) and its d = b·scaling + M v. */
+static void kn_row_ldp(kn_slot* s, int r) {
+    const int n = KN_N, q = s->rows[r], jx = q / 2 + 1, ic = n + r;
+    DAQPWorkspace* work = &s->work;
+    c_float* row = work->M + r * n;
+    casadi_real l0 = q % 2 == 0, l1 = q % 2 == 1, t0, e, sum = 0.0, sc;
+    int i;
+    for (i = jx; i < n; ++i) row[KN_REV(i)] = 0.0;
+    for (i = jx - 1; i >= 0; --i) {
+        const casadi_real *bd = s->Bd + 2 * i, *acl = s->Acl + 4 * i;
+        e = l0 * bd[0] + l1 * bd[1];
+        row[KN_REV(i)] = e;
+        sum += e * e;
+        t0 = l0 * acl[0] + l1 * acl[1];
+        l1 = l0 * acl[2] + l1 * acl[3];
+        l0 = t0;
+    }
+    s->zero_row[r] = sum < s->settings.zero_tol;
+    if (s->zero_row[r]) {
+        work->sense[ic] = IMMUTABLE;
+        return;
+    }
+    sc = 1.0 / sqrt(sum);
+    work->scaling[ic] = sc;
+    for (i = 0, sum = 0.0; i < n; ++i) {
+        row[i] *= sc;
+        sum += row[i] * work->v[i];
+    }
+    work->dupper[ic] = s->bupper[ic] * sc + sum;
+    work->dlower[ic] = s->blower[ic] * sc + sum;
+}
+
+/* Put state row q into the QP as its last row (its LDP row follows in kn_daqp). */
 static void kn_add_row(kn_slot* s, int q, int sense) {
     const int n = KN_N, i = s->n_rows++;
-    memcpy(s->A + i * n, s->M + (KN_X(q / 2 + 1) + q % 2) * n, n * sizeof(c_float));
     s->blower[n + i] = s->row_lower[q];
     s->bupper[n + i] = s->row_upper[q];
     s->sense[n + i] = sense;
@@ -106,44 +245,69 @@ static void kn_add_row(kn_slot* s, int q, int sense) {
 }
 
 /* Solve the QP of slot s with the rows added so far, from the working set in s->sense;
- * `factor`: the Hessian changed (else only rows were added). 0 on success. */
+ * `factor`: the linearisation changed (else only rows were added). The LDP is written
+ * here as DAQP's update_ldp would (sense, Rinv, M, v, d, the check of the bounds), from
+ * the Riccati factors instead of a Cholesky factorisation. 0 on success. */
 static int kn_daqp(kn_slot* s, int factor) {
     DAQPResult result;
-    int i, mask = UPDATE_M | UPDATE_d | UPDATE_sense;
-    if (factor) mask |= UPDATE_Rinv | UPDATE_v;
-    /* DAQP 0.5 keeps a diagonal Hessian's factor in RinvD and sets Rinv to NULL; a second
-     * diagonal Hessian in a row (m = 0 over the horizon: no tracking term) then writes
-     * through the NULL: give it its buffer back first */
-    if (factor && s->work.Rinv == NULL && s->work.RinvD != NULL) {
-        s->work.Rinv = s->work.RinvD;
-        s->work.RinvD = NULL;
+    DAQPWorkspace* work = &s->work;
+    int i;
+    c_float diff;
+    s->qp.m = work->m = KN_N + s->n_rows;
+    for (i = 0; i < s->qp.m; ++i) work->sense[i] = s->sense[i];
+    for (i = 0; i < s->n_ldp && !factor; ++i)  /* rows ignored before stay ignored */
+        if (s->zero_row[i]) work->sense[KN_N + i] = IMMUTABLE;
+    if (factor) {
+        if (kn_factor(s)) return 1;
+        s->n_ldp = 0;
     }
-    s->qp.m = s->work.m = KN_N + s->n_rows;
-    if (update_ldp(mask, &s->work) < 0) return 1;
-    reset_daqp_workspace(&s->work);
-    if (activate_constraints(&s->work) < 0) {  /* an over-determined warm start: start cold */
+    for (; s->n_ldp < s->n_rows; ++s->n_ldp) kn_row_ldp(s, s->n_ldp);
+    for (i = 0; i < s->qp.m; ++i) {  /* update_ldp's check of the bounds */
+        if (work->sense[i] & IMMUTABLE) continue;
+        diff = s->bupper[i] - s->blower[i];
+        if (diff < -s->settings.primal_tol) return 1;  /* infeasible */
+        if (diff < s->settings.zero_tol) work->sense[i] |= ACTIVE + IMMUTABLE;
+    }
+    work->reuse_ind = 0;
+    reset_daqp_workspace(work);
+    if (activate_constraints(work) < 0) {  /* an over-determined warm start: start cold */
         for (i = 0; i < s->qp.m; ++i) s->sense[i] = 0;
-        update_ldp(UPDATE_sense, &s->work);
-        reset_daqp_workspace(&s->work);
+        update_ldp(UPDATE_sense, work);
+        reset_daqp_workspace(work);
     }
     result.x = s->x;
     result.lam = s->lam;
-    daqp_solve(&result, &s->work);
+    daqp_solve(&result, work);
     /* the iteration limit is the tick's, over all runs: what is left for the next one */
-    s->settings.iter_limit -= s->work.iterations - 1;
+    s->settings.iter_limit -= work->iterations - 1;
     return result.exitflag == EXIT_OPTIMAL ? 0 : 1;
 }
 
-/* The state rows violated by the QP's solution go into the QP (0: none, it is solved). */
+/* The step of DAQP's solution, by the forward recursion of the continuity rows. */
+static void kn_expand(kn_slot* s) {
+    casadi_real a0, a1, u;
+    int k;
+    s->step[KN_X(0)] = s->m[KN_X(0)];
+    s->step[KN_X(0) + 1] = s->m[KN_X(0) + 1];
+    for (k = 0; k < KN_N; ++k) {
+        const casadi_real* ab = s->ab + 6 * k;
+        a0 = s->step[KN_X(k)]; a1 = s->step[KN_X(k) + 1];
+        u = s->x[KN_REV(k)];
+        s->step[KN_U(k)] = u;
+        s->step[KN_X(k + 1)] = ab[0] * a0 + ab[2] * a1 + ab[4] * u + s->c[2 * k];
+        s->step[KN_X(k + 1) + 1] = ab[1] * a0 + ab[3] * a1 + ab[5] * u + s->c[2 * k + 1];
+    }
+}
+
+/* The step of the QP's solution; the state rows it violates go into the QP (0: none,
+ * it is solved). */
 static int kn_add_violated(kn_slot* s) {
-    const int n = KN_N;
-    int q, j, added = 0;
-    c_float v;
+    int q, r, added = 0;
+    kn_expand(s);
     for (q = 0; q < KN_NG; ++q) {
-        const c_float* mq = s->M + (KN_X(q / 2 + 1) + q % 2) * n;
         if (s->in_qp[q]) continue;
-        for (j = 0, v = 0.0; j < n; ++j) v += mq[j] * s->x[j];
-        if (v > s->row_upper[q] + KN_PRIMAL_TOL || v < s->row_lower[q] - KN_PRIMAL_TOL) {
+        r = KN_X(q / 2 + 1) + q % 2;
+        if (s->step[r] > s->ub[r] + KN_PRIMAL_TOL || s->step[r] < s->lb[r] - KN_PRIMAL_TOL) {
             kn_add_row(s, q, 0);
             added = 1;
         }
@@ -154,9 +318,9 @@ static int kn_add_violated(kn_slot* s) {
 static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     const int n = KN_N, nr = KN_NR;
     const casadi_real *w_in = arg[0], *lam_w_in = arg[1], *lam_g_in = arg[2], *p_in = arg[3];
-    casadi_real *M = s->M, *T = s->T, *m = s->m;
-    int i, j, k, q, r, col, hi;
-    casadi_real v, a0, a1;
+    casadi_real *m = s->m, *y = s->y;
+    int i, k, q, r, col;
+    casadi_real v, a0, a1, t0;
 
     /* the linearisation */
     s->arg[0] = w_in; s->arg[1] = p_in;
@@ -164,60 +328,34 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     s->res[4] = s->lb; s->res[5] = s->ub;
     if (KN_LIN(s->arg, s->res, s->iw, s->w, 0)) return 1;
 
-    /* condensing: the rows of M and m, stage by stage */
-    memset(M, 0, sizeof(s->M));
-    m[KN_X(0)] = s->lb[KN_X(0)];          /* the measured state: fixed step */
+    /* m: the step with all inputs zero (the measured state's step is fixed) */
+    m[KN_X(0)] = s->lb[KN_X(0)];
     m[KN_X(0) + 1] = s->lb[KN_X(0) + 1];
     for (k = 0; k < n; ++k) {
-        const casadi_real* ab = s->ab + 6 * k;  /* A_k column-major, then B_k */
-        casadi_real *x0 = M + KN_X(k) * n, *x1 = x0 + n;
-        casadi_real *y0 = M + KN_X(k + 1) * n, *y1 = y0 + n;
-        M[KN_U(k) * n + k] = 1.0;
-        m[KN_U(k)] = 0.0;
-        for (j = 0; j < k; ++j) {
-            y0[j] = ab[0] * x0[j] + ab[2] * x1[j];
-            y1[j] = ab[1] * x0[j] + ab[3] * x1[j];
-        }
-        y0[k] = ab[4];
-        y1[k] = ab[5];
+        const casadi_real* ab = s->ab + 6 * k;
         a0 = m[KN_X(k)]; a1 = m[KN_X(k) + 1];
+        m[KN_U(k)] = 0.0;
         m[KN_X(k + 1)] = ab[0] * a0 + ab[2] * a1 + s->c[2 * k];
         m[KN_X(k + 1) + 1] = ab[1] * a0 + ab[3] * a1 + s->c[2 * k + 1];
     }
-/* leading columns of row r of M that may be non-zero */
-#define KN_HI(r) ((r) % 3 == 2 ? (r) / 3 + 1 : (r) / 3)
-    /* T = H M and y = H m + ∇f, H sparse (compressed columns) */
-    memset(T, 0, sizeof(s->T));
-    memcpy(s->y, s->grad, sizeof(s->y));
-    for (col = 0; col < nr; ++col) {
-        const casadi_real* mc = M + col * n;
-        hi = KN_HI(col);
-        for (q = KN_H_COLIND[col]; q < KN_H_COLIND[col + 1]; ++q) {
-            casadi_real h = s->hnz[q];
-            casadi_real* tr = T + KN_H_ROW[q] * n;
-            for (j = 0; j < hi; ++j) tr[j] += h * mc[j];
-            s->y[KN_H_ROW[q]] += h * m[col];
-        }
-    }
-    /* upper triangle of Mᵀ T (DAQP reads the upper triangle) and Mᵀ y */
-    memset(s->H, 0, sizeof(s->H));
-    memset(s->f, 0, sizeof(s->f));
-    for (r = 0; r < nr; ++r) {
-        const casadi_real *mr = M + r * n, *tr = T + r * n;
-        const int t_hi = KN_T_HI[r];  /* T's row r is zero from column t_hi on */
-        hi = KN_HI(r);
-        for (i = 0; i < hi; ++i) {
-            casadi_real mi = mr[i];
-            c_float* hrow = s->H + i * n;
-            for (j = i; j < t_hi; ++j) hrow[j] += mi * tr[j];
-            s->f[i] += mi * s->y[r];
-        }
+    /* the condensed gradient Mᵀ (H m + ∇f), by the adjoint recursion */
+    memcpy(y, s->grad, sizeof(s->y));
+    for (col = 0; col < nr; ++col)
+        for (q = KN_H_COLIND[col]; q < KN_H_COLIND[col + 1]; ++q)
+            y[KN_H_ROW[q]] += s->hnz[q] * m[col];
+    a0 = y[KN_X(n)]; a1 = y[KN_X(n) + 1];
+    for (k = n - 1; k >= 0; --k) {
+        const casadi_real* ab = s->ab + 6 * k;
+        s->f[KN_REV(k)] = y[KN_U(k)] + ab[4] * a0 + ab[5] * a1;
+        t0 = y[KN_X(k)] + ab[0] * a0 + ab[1] * a1;
+        a1 = y[KN_X(k) + 1] + ab[2] * a0 + ab[3] * a1;
+        a0 = t0;
     }
     /* the input bounds, and the state rows the warm start has active */
     for (k = 0; k < n; ++k) {
-        s->blower[k] = s->lb[KN_U(k)];
-        s->bupper[k] = s->ub[KN_U(k)];
-        s->sense[k] = kn_sense(lam_w_in[KN_WS_U[k]]);
+        s->blower[KN_REV(k)] = s->lb[KN_U(k)];
+        s->bupper[KN_REV(k)] = s->ub[KN_U(k)];
+        s->sense[KN_REV(k)] = kn_sense(lam_w_in[KN_WS_U[k]]);
     }
     s->n_rows = 0;
     for (q = 0; q < KN_NG; ++q) {
@@ -233,7 +371,7 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     /* DAQP on these; while its solution violates a state row, again with those rows
      * added (from the solution's working set). A relaxation's solution that satisfies
      * every row is the QP's solution. Rows only come in: at most 2N + 1 solves, and
-     * KN_ITER_LIMIT DAQP iterations in all. */
+     * KN_ITER_LIMIT DAQP iterations in all. The last check leaves the step in s->step. */
     s->settings.iter_limit = KN_ITER_LIMIT;
     if (kn_daqp(s, 1)) return 1;
     while (kn_add_violated(s)) {
@@ -242,17 +380,6 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
         if (kn_daqp(s, 0)) return 1;
     }
 
-    /* the step, by the forward recursion of the continuity rows */
-    s->step[KN_X(0)] = m[KN_X(0)];
-    s->step[KN_X(0) + 1] = m[KN_X(0) + 1];
-    for (k = 0; k < n; ++k) {
-        const casadi_real* ab = s->ab + 6 * k;
-        a0 = s->step[KN_X(k)]; a1 = s->step[KN_X(k) + 1];
-        s->step[KN_U(k)] = s->x[k];
-        s->step[KN_X(k + 1)] = ab[0] * a0 + ab[2] * a1 + ab[4] * s->x[k] + s->c[2 * k];
-        s->step[KN_X(k + 1) + 1] = ab[1] * a0 + ab[3] * a1 + ab[5] * s->x[k]
-                                   + s->c[2 * k + 1];
-    }
     /* the QP's largest residual: bounds of the step (the continuity rows hold by
      * construction, up to rounding) */
     s->violation = 0.0;
@@ -266,7 +393,7 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
 
     /* bound multipliers; the stationarity residual H Δw + ∇f + λ without the rows */
     memset(s->lam_x, 0, sizeof(s->lam_x));
-    for (k = 0; k < n; ++k) s->lam_x[KN_U(k)] = s->lam[k];
+    for (k = 0; k < n; ++k) s->lam_x[KN_U(k)] = s->lam[KN_REV(k)];
     for (i = 0; i < s->n_rows; ++i) {
         q = s->rows[i];
         s->lam_x[KN_X(q / 2 + 1) + q % 2] = s->lam[n + i];
