@@ -10,7 +10,7 @@ from kneeaan.compiled import codegen
 from kneeaan.errors import ConfigError, SolverError
 from kneeaan.model import KneeParams
 from kneeaan.mpc import MpcSettings, MpcSolver, MpcStatus, ReferenceSolver
-from kneeaan.mpc.ocp import OcpStructure, build_ocp
+from kneeaan.mpc.ocp import CONSTANTS, OcpStructure, build_ocp, param_layout
 from kneeaan.trajectory import SinusoidReference
 
 S1 = KneeParams(0.0377, 0.0207, 1.7536) + KneeParams(0.4315, 0.1676, 14.256)
@@ -194,8 +194,12 @@ def test_model_equation_sign_in_the_ocp():
     p = np.zeros(ocp.p.shape[0])
     p[0] = 0.3
     w[0] = 0.3
-    consts = np.array([1.0, 0.0, 0.0, 0.01, 1e4, 0.1, 0.0, 1e3, 0, 1.4, -2, 2, -25, 25, 0.2, 0.0])
-    p[-len(consts):] = consts
+    consts = dict(inertia=1.0, damping=0.0, gravity_torque=0.0, dt_s=0.01, w_theta=1e4,
+                  w_tau=0.1, terminal_weight=0.0, slack_penalty=1e3, theta_min=0.0,
+                  theta_max=1.4, theta_dot_min=-2.0, theta_dot_max=2.0, tau_min=-25.0,
+                  tau_max=25.0, shift_fraction=0.2, tracking_decades=0.0,
+                  human_torque_exponent=0.0)
+    p[param_layout(2).constants] = [consts[name] for name in CONSTANTS]
     residual = np.asarray(g(w, p)).ravel()
     # x_1 = 0 in w, so the continuity residual is F(x_0, u_0): θ̇ grows by u·dt/J = +0.05
     assert residual[1] == pytest.approx(0.05, rel=1e-9)
