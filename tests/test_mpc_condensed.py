@@ -224,6 +224,29 @@ def test_auto_takes_the_condensed_qp_at_every_horizon():
     assert MpcSettings(intervals=100, qp_solver="qrqp").hard_qp_solver == "qrqp"
 
 
+def test_only_the_daqp_the_glue_is_written_against_counts(tmp_path, monkeypatch):
+    """The glue fills DAQP's workspace itself: a casadi whose DAQP headers differ from the
+    ones it was written against (DAQP 0.5.0) counts as shipping no DAQP."""
+    import shutil
+
+    import casadi
+
+    import kneeaan.mpc.settings as mpc_settings
+
+    include, archive = mpc_settings.casadi_daqp_files()
+    fake = tmp_path / "casadi"
+    shutil.copytree(include / "daqp", fake / "include" / "daqp")
+    shutil.copy(archive, fake / "libdaqpstat.a")
+    monkeypatch.setattr(casadi, "__file__", str(fake / "__init__.py"))
+    probe = mpc_settings.casadi_daqp_files.__wrapped__  # not the cached answer
+    assert probe() == (fake / "include", fake / "libdaqpstat.a")
+    types_h = fake / "include" / "daqp" / "types.h"
+    types_h.write_text(types_h.read_text() + "\n/* another DAQP */\n")
+    assert probe() is None
+    (fake / "include" / "daqp" / "types.h").unlink()
+    assert probe() is None
+
+
 def test_auto_takes_the_sparse_qp_when_casadi_ships_no_daqp(monkeypatch):
     """A casadi build without DAQP's headers or library: ``auto`` runs qrqp rather than
     failing to build; an explicit ``daqp`` still says what is missing when built."""

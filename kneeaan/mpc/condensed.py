@@ -75,7 +75,9 @@ def daqp_build_args() -> tuple[tuple[str, ...], tuple[str, ...]]:
     files = casadi_daqp_files()
     if files is None:
         raise SolverError(f"casadi {ca.__version__} at {Path(ca.__file__).parent} ships no "
-                          "DAQP headers or libdaqpstat.a; set the MPC's qp_solver to \"qrqp\"")
+                          "DAQP headers or libdaqpstat.a, or a DAQP other than the one the "
+                          "condensed step is written against (DAQP 0.5.0, casadi 3.8.2); set "
+                          "the MPC's qp_solver to \"qrqp\"")
     include, archive = files
     return (f"-I{include}", f"-I{include / 'daqp'}"), (str(archive),)
 

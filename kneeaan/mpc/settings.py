@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import hashlib
 from pathlib import Path
 from typing import Literal
 
@@ -11,18 +12,32 @@ from pydantic import Field, field_validator, model_validator
 from kneeaan.config import FrozenModel
 
 TorqueReference = Literal["zero", "gravity", "need"]
+
+#: Headers of the DAQP the condensed step's glue is written against (DAQP 0.5.0, as
+#: casadi 3.8.2 ships it) and their SHA-256 over the concatenation in this order. The glue
+#: fills DAQP's workspace buffers (the factor Rinv, v, scaling, d, M) itself, so another
+#: DAQP, even one with the same API, may lay them out or read them differently.
+DAQP_HEADERS = ("api.h", "constants.h", "daqp.h", "factorization.h", "types.h", "utils.h")
+DAQP_HEADERS_SHA256 = "966c1929c89622e888d454bdbfd5eec62d81968a06892b939d539e7cc90b300d"
+
+
 @functools.cache
 def casadi_daqp_files() -> tuple[Path, Path] | None:
     """``(include directory, libdaqpstat.a)`` of the DAQP the installed casadi ships (the
-    condensed step compiles against and links them), None when it ships none: ``auto``
-    then takes the sparse qrqp QP."""
+    condensed step compiles against and links them), None when it ships none or a DAQP
+    whose headers differ from :data:`DAQP_HEADERS_SHA256`: ``auto`` then takes the sparse
+    qrqp QP."""
     import casadi
 
     root = Path(casadi.__file__).resolve().parent
     include, archive = root / "include", root / "libdaqpstat.a"
-    if (include / "daqp" / "api.h").is_file() and archive.is_file():
-        return include, archive
-    return None
+    headers = [include / "daqp" / name for name in DAQP_HEADERS]
+    if not (archive.is_file() and all(path.is_file() for path in headers)):
+        return None
+    digest = hashlib.sha256()
+    for path in headers:
+        digest.update(path.read_bytes())
+    return (include, archive) if digest.hexdigest() == DAQP_HEADERS_SHA256 else None
 
 
 class MpcSettings(FrozenModel):
