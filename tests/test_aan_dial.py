@@ -60,12 +60,15 @@ def _ocp_terms(torque_reference: str, tau_h: float, theta: float, decades: float
     return residuals[1], weights[0]
 
 
-def _predicted_velocity_gain(tau_h: float, m: float, decades: float, exponent: float) -> float:
+def _predicted_velocity_gain(tau_h: float, m: float, decades: float, exponent: float,
+                             reference_step: float = 0.01) -> float:
     """θ̇ at the end of the first interval from rest at θ = 0, u = 0 (rad/s): what the
-    OCP's dynamics make of the person's torque."""
+    OCP's dynamics make of the person's torque, with the reference moving by
+    ``reference_step`` rad over the interval."""
     n = 2
     ocp = build_ocp(OcpStructure(n, 1, "zero", True))
     p = _ocp_parameters(ocp, n, tau_h, decades, m, exponent)
+    p[param_layout(n).theta_ref] = reference_step * np.arange(n + 1)
     f = ca.Function("g", [ocp.w, ocp.p], [ocp.g])
     w = np.zeros(ocp.w.shape[0])
     return float(np.asarray(f(w, p)).ravel()[1])  # F(x0, u0)[θ̇] − θ̇_1 with θ̇_1 = 0
@@ -80,6 +83,9 @@ def test_the_mpcs_prediction_carries_the_persons_torque_as_far_as_it_tracks():
     for m in (1.0, 0.5, 0.2):
         share = tracking_factor(m, 3.0) ** 0.25
         assert _predicted_velocity_gain(5.0, m, 3.0, 0.25) == pytest.approx(share * full)
+    # a torque against the reference's motion (a resisting person) stays whole
+    assert _predicted_velocity_gain(5.0, 0.2, 3.0, 0.25, -0.01) == pytest.approx(full)
+    assert _predicted_velocity_gain(-5.0, 0.2, 3.0, 0.25, 0.01) == pytest.approx(-full)
     assert human_torque_factor(1.0, 0.25) == 1.0
     assert human_torque_factor(0.0, 0.0) == 1.0 and human_torque_factor(0.0, 0.25) < 1e-2
 

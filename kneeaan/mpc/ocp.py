@@ -182,10 +182,12 @@ def human_torque_factor(tracking, exponent):
     φ = :func:`tracking_factor` and ``k`` = ``MpcSettings.human_torque_tracking_exponent``.
 
     k = 0 is the paper's model (the whole τ̂h, whatever m). With k > 0 the prediction
-    carries the person's torque to the extent the MPC tracks: at m = 1 all of it (the
-    robot holds the reference against the person, cancelling what it foresees), as m
-    falls less of it, so a robot asked to yield no longer predicts that an assisting
-    person runs the leg away and brakes them for it (docs/control.md). φ is floored at
+    carries an assisting person's torque (one pushing the leg the way the reference goes,
+    :func:`build_ocp`) to the extent the MPC tracks: at m = 1 all of it (the robot holds
+    the reference against the person, cancelling what it foresees), as m falls less of
+    it, so a robot asked to yield no longer predicts that an assisting person runs the
+    leg away and brakes them for it (docs/control.md); a resisting torque stays whole.
+    φ is floored at
     1e-12 so that φ^k stays finite and 0^0 does not arise; works on floats, numpy arrays
     and casadi expressions.
     """
@@ -229,7 +231,12 @@ def build_ocp(structure: OcpStructure) -> Ocp:
         x_k, x_next = state(k), state(k + 1)
         u_k = w[STAGE * k + 2]
         slack = w[STAGE * k + 3: STAGE * k + 5]
-        tau_h_k = human_share[k] * tau_h[k] if structure.human_torque_in_model else 0.0
+        # the share applies to a torque that pushes the leg the way the reference goes (an
+        # assisting person, who regulates their own movement); one that resists it stays
+        # whole, so that the MPC still foresees a resisting person pushing toward a bound
+        assisting = tau_h[k] * (theta_ref[k + 1] - theta_ref[k]) > 0
+        share = ca.if_else(assisting, human_share[k], 1.0)
+        tau_h_k = share * tau_h[k] if structure.human_torque_in_model else 0.0
         g.append(rk4_step(x_k, u_k, tau_h_k, model, c["dt_s"], structure.rk4_steps) - x_next)
         lbg += [0.0, 0.0]
         ubg += [0.0, 0.0]
