@@ -79,7 +79,8 @@ def test_the_mpcs_prediction_carries_the_persons_torque_as_far_as_it_tracks():
     full = _predicted_velocity_gain(5.0, 1.0, 3.0, 0.0)
     assert full == pytest.approx(5.0 * 0.01, rel=0.02)  # τ̂h/J·dt with J = 1, B = 0
     assert _predicted_velocity_gain(5.0, 0.3, 3.0, 0.0) == pytest.approx(full)
-    # k > 0: φ(m)^k of it; all of it at m = 1, less as m falls, none of it without τ̂h
+    # k > 0, a torque with the reference's motion (assisting): φ(m)^k of it, all of it
+    # at m = 1, less as m falls
     for m in (1.0, 0.5, 0.2):
         share = tracking_factor(m, 3.0) ** 0.25
         assert _predicted_velocity_gain(5.0, m, 3.0, 0.25) == pytest.approx(share * full)

@@ -70,8 +70,9 @@ class PresetSettings(FrozenModel):
         D = 3 the stiffness falls by three more decades from m = 1 to m → 0, so pS and pA act
         over the whole range of m (docs/control.md, "The compliance dial").
     human_torque_tracking_exponent : float
-        k of the share ``φ(m)^k`` of τ̂h the MPC's prediction carries (``MpcSettings``):
-        0 is the paper's full τ̂h; with k = 0.25 a robot asked to yield (low m) no longer
+        k of the share ``φ(m)^k`` of an assisting τ̂h (pushing the way the reference goes;
+        a resisting one stays whole) the MPC's prediction carries (``MpcSettings``): 0 is
+        the paper's full τ̂h; with k = 0.25 a robot asked to yield (low m) no longer
         foresees an assisting person's whole torque as a runaway and brakes them for it
         (docs/control.md, "The compliance dial").
     bound_margin_rad, bound_margin_rad_s : float

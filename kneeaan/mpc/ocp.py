@@ -187,9 +187,8 @@ def human_torque_factor(tracking, exponent):
     the reference against the person, cancelling what it foresees), as m falls less of
     it, so a robot asked to yield no longer predicts that an assisting person runs the
     leg away and brakes them for it (docs/control.md); a resisting torque stays whole.
-    φ is floored at
-    1e-12 so that φ^k stays finite and 0^0 does not arise; works on floats, numpy arrays
-    and casadi expressions.
+    φ is floored at 1e-12 so that φ^k stays finite and 0^0 does not arise; works on
+    floats, numpy arrays and casadi expressions.
     """
     return ca.fmax(tracking, 1e-12) ** exponent
 

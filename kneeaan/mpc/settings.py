@@ -64,8 +64,9 @@ class MpcSettings(FrozenModel):
     human_torque_tracking_exponent: float = Field(
         0.0, ge=0.0, le=4.0,
         description="k of the person's torque in the MPC's prediction, φ(m)^k·τ̂h with φ(m) "
-        "the tracking factor: 0 is the paper's full τ̂h; with k > 0 the MPC counteracts "
-        "the person only as far as it is asked to track (docs/control.md, 'The compliance "
+        "the tracking factor, for a torque pushing the way the reference goes (a resisting "
+        "one stays whole): 0 is the paper's full τ̂h; with k > 0 the MPC counteracts an "
+        "assisting person only as far as it is asked to track (docs/control.md, 'The compliance "
         "dial')")
     terminal_weight: float = Field(
         0.0,

@@ -146,8 +146,8 @@ def measure(subject, condition: str, *, preset: str = "safe", p_a: float = 0.5,
     keep = t >= t[0] + skip_s
     phase = CONDITION_PHASE[condition]
     mask = keep & (phase_masks(control["ref_phase"])[phase] if phase else True)
-    m = phase_metrics(control, mask, tick_period(t))
     dt = tick_period(t)
+    m = phase_metrics(control, mask, dt)
     human_power = control["sim_tau_h"][mask] * control["theta_dot"][mask]
     tau_e = control["tau_e"][mask]
     support = cfg.knee.gravity_torque * np.sin(control["theta"][mask])
