@@ -516,6 +516,13 @@ class HaltingReference:
         self._fill()
         return self.halted
 
+    def rewind(self, clock_s: float, halted: bool) -> None:
+        """Go back to an earlier state of :meth:`advance`: the clock ``clock_s`` (s) and the
+        halted flag, with the horizon refilled (the ramp-in is kept)."""
+        self.clock_s = float(clock_s)
+        self.halted = bool(halted)
+        self._fill()
+
     def _fill(self) -> None:
         state = self._state
         if self._kernel_call is not None:

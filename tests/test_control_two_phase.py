@@ -109,3 +109,71 @@ def test_a_forgotten_complete_tick_is_run_by_the_next_control_without_emg():
     law.complete_tick(backend.emg.read())
     assert float(second["t"]) > float(first["t"]) and second["emg_count"] > 0
     backend.close()
+
+
+def _drive_skipping(law: ControlLaw, condition: str, *, prepared: bool, skip_at=(),
+                    parameter_at=None, adaptation_ticks: int = TICKS) -> np.ndarray:
+    """Two-phase ticks on the simulator; at the ticks in ``skip_at`` the backend advances
+    three periods (two deadlines skipped); at ``parameter_at = (tick, name, value)`` a
+    run-time parameter changes between ticks. ``prepared=False`` drops the horizon the
+    law prepared after each command, so every tick computes it at the reading's time."""
+    backend = SimBackend(SIM, SUBJECT, condition, seed=4)
+    backend.open()
+    period = 1.0 / law.cfg.rate_hz
+    records = np.zeros(adaptation_ticks, RECORD_DTYPE)
+    record = np.zeros((), RECORD_DTYPE)
+    for i in range(adaptation_ticks):
+        if parameter_at is not None and i == parameter_at[0]:
+            law.set_parameter(parameter_at[1], parameter_at[2])
+        if not prepared:
+            law._drop_prepared_horizon()
+        tau_e = law.control(backend.actuator.read(), record)
+        backend.actuator.command_torque(tau_e)
+        law.complete_tick(backend.emg.read())
+        backend.show_reference(float(record["theta_ref"]), float(record["theta_dot_ref"]))
+        records[i] = record
+        for _ in range(3 if i in skip_at else 1):
+            backend.advance(period)
+    backend.close()
+    return records
+
+
+def test_the_horizon_prepared_after_the_command_is_the_one_the_tick_would_compute():
+    """The reference and the FLA run after the command, for a reading one period later
+    (off the critical path). Through halts and a pS change between ticks (ER with
+    adaptation: m falls at once with pS) and through skipped deadlines (EA), the records
+    equal those of a law that computes them at each reading (to rounding: one period
+    against the difference of two reading times, which the closed loop carries on at the
+    1e-9 level)."""
+    scenarios = [
+        ("ER", truth_config(adaptation=True, r_th=0.3, p_s=0.2),
+         {"parameter_at": (1000, "p_s", 1.0)}),
+        ("EA", truth_config(), {"skip_at": (700, 1100)}),
+    ]
+    for condition, cfg, change in scenarios:
+        ahead, direct = (_drive_skipping(ControlLaw.from_config(cfg), condition,
+                                         prepared=prepared, **change)
+                         for prepared in (True, False))
+        if condition == "ER":
+            halted = (ahead["flags"] & int(Flag.HALTED)) != 0
+            assert halted.any() and not halted.all()  # the halting path is exercised
+            assert ahead["mode_weight"][999] - ahead["mode_weight"][1000] > 0.5  # pS
+        else:
+            assert np.diff(ahead["t"]).max() > 0.005  # the skipped deadlines
+        for name in ("theta_ref", "theta_dot_ref", "mu_a", "mu_s", "mode_weight", "tau_e",
+                     "theta"):
+            np.testing.assert_allclose(ahead[name], direct[name], rtol=0, atol=1e-6,
+                                       err_msg=f"{condition} {name}")
+        np.testing.assert_array_equal(ahead["flags"], direct["flags"])
+
+
+def test_a_skipped_deadline_advances_the_reference_by_the_time_that_passed():
+    """A reading three periods after the last moves the reference's clock three periods
+    (the prepared one-period horizon is recomputed), as the shape at the reading's time
+    says once the ramp-in is over."""
+    law = ControlLaw.from_config(truth_config())
+    records = _drive_skipping(law, "EA", prepared=True, skip_at=(1200,))
+    reference = law.cfg.reference
+    after = records[1201:]
+    shape = np.array([reference.theta(t) for t in after["t"] - records["t"][0]])
+    np.testing.assert_allclose(after["theta_ref"], shape, rtol=0, atol=1e-9)

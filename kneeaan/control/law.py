@@ -337,6 +337,14 @@ class ControlLaw:
         self._no_emg = EmgChunk(np.empty(0), np.empty((0, cfg.n_emg_channels)), False)
         self._hte_on = False  # the prepared horizon's state (set by start/_prepare_intent)
         self._tau_h_hat_now = 0.0
+        # the reference and FLA horizon of the next tick (_advance_horizon), prepared by
+        # complete_tick for a reading one period later; control() takes it for a reading
+        # within half a period of that, else recomputes it for the reading's own time
+        self._period_s = 1.0 / cfg.rate_hz
+        self._dt_tolerance_s = 0.5 * self._period_s
+        self._prepared_dt: float | None = None
+        self._horizon_before = (0.0, False, self._m_last, self._mu_s_last)
+        self._mu_a_now = 0.0
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -398,6 +406,7 @@ class ControlLaw:
         Resets the filter, the supervisor, the solver's warm start and the reference clock.
         """
         self.complete_tick(self._no_emg)  # a record left open by a previous run
+        self._drop_prepared_horizon()
         t = feedback.t_s
         tau0 = feedback.tau_e_measured if math.isfinite(feedback.tau_e_measured) else 0.0
         self._safety.reset(t, tau0)
@@ -453,6 +462,7 @@ class ControlLaw:
         """Switch to a new reference (a new trial segment) whose clock starts at ``t_start_s``
         on the session clock (the next tick advances it by one period). It ramps in from the
         leg's angle at the session's start, or later from the reference in force."""
+        self._drop_prepared_horizon()
         ramp_from = (self._theta_start if self._t_last == self._t_start
                      else float(self._theta_ref_h[0]))
         self._set_href(HaltingReference(reference, self._n + 1, self._interval_s,
@@ -472,6 +482,7 @@ class ControlLaw:
             Unknown name or a value outside [0, 1].
         """
         check_option("parameter", name, tuple(RUNTIME_PARAMETERS))
+        self._drop_prepared_horizon()
         lo, hi = RUNTIME_PARAMETERS[name]
         value = float(value)
         if not (lo <= value <= hi):
@@ -582,43 +593,28 @@ class ControlLaw:
         # 1. joint-state checks; the HTE horizon (_tau_h_h) was prepared after the last
         # command from the EMG read then (complete_tick)
         state_ok = sup.check_feedback(feedback)
-        hte_on = self._hte_on
         tau_h_hat = self._tau_h_hat_now
 
-        # 2. reference over the horizon (halting: the reference's own clock stops)
+        # 2.–3. reference and FLA over the horizon: prepared after the previous command for
+        # one control period later (complete_tick); recomputed here only when this reading
+        # is not one period after the last (the first tick, a skipped deadline) or a new
+        # reference or parameter came in between
         href = self._href
-        was_halted = href.halted
-        halted = href.advance(dt, self._mu_s_last)
+        prepared = self._prepared_dt
+        self._prepared_dt = None
+        if prepared is None or abs(dt - prepared) > self._dt_tolerance_s:
+            if prepared is not None:
+                self._undo_horizon()
+            self._advance_horizon(dt)
+        was_halted, mu_s_before = self._horizon_before[1], self._horizon_before[3]
+        halted = href.halted
         if halted != was_halted:
             self._event(t, "halt" if halted else "resume",
-                        f"mu_s={self._mu_s_last:.3f} {'>' if halted else '<='} "
+                        f"mu_s={mu_s_before:.3f} {'>' if halted else '<='} "
                         f"R_th={self._r_th:g}")
         theta_ref = float(href.theta_ref[0])
         theta_dot_ref = float(href.theta_dot_ref[0])
-
-        # 3. FLA → μA, μS, m over the horizon (fed the velocity the reference would have had)
-        # in aan mode m may fall at once but rise at most `rise` per second, over the
-        # horizon too: the FLA applies the limit (m_cap, its rise_offsets)
-        rise = cfg.mode_weight_rise_per_s if self.mode == "aan" else None
-        fla = self._fla
-        if rise is not None:
-            fla.m_cap[0] = self._m_last + rise * dt
-        if hte_on:
-            self._fla_horizon()  # μA, μS over the horizon; m into _mode_weight_h
-            mu_a = float(fla.mu_a[0])
-            mu_s = float(fla.mu_s[0])
-        else:
-            mu_a = mu_s = 0.0
-        if self.mode == "aan":
-            if not hte_on:
-                self._mode_weight_h.fill(1.0)
-                fla.limit_rise(self._mode_weight_h)
-            self._m_last = float(self._mode_weight_h[0])
-        elif self._uses_mpc:
-            self._mode_weight_h.fill(fixed_mode_weight(self.mode, self._p_a, self._p_s))
-        else:
-            self._mode_weight_h.fill(math.nan)
-        self._mu_s_last = mu_s
+        mu_a, mu_s = self._mu_a_now, self._mu_s_last
 
         # 4. MPC (or PD) → τe
         cost = math.nan
@@ -725,6 +721,9 @@ class ControlLaw:
                         f"{n_raw} EMG samples in one tick; the record keeps the newest "
                         f"{MAX_EMG_PER_TICK} (the envelope used all)")
         self._prepare_intent(t, emg)
+        # the next tick's reference and m, off its critical path (one period ahead)
+        self._advance_horizon(self._period_s)
+        self._prepared_dt = self._period_s
 
     def _prepare_intent(self, t: float, emg: EmgChunk) -> None:
         """Signal checks, envelope and HTE horizon from ``emg`` (read at tick time ``t``)
@@ -743,6 +742,57 @@ class ControlLaw:
             self._tau_h_h.fill(0.0)
             if self._predictor is not None:
                 self._predictor.reset()
+
+    def _advance_horizon(self, dt: float) -> None:
+        """Advance the reference by ``dt`` s and run the FLA: θr, θ̇r and m over the horizon,
+        μA and μS now (``_mu_a_now``, ``_mu_s_last``), on the τ̂h horizon prepared by
+        :meth:`_prepare_intent`. What it changes is kept in ``_horizon_before`` for
+        :meth:`_undo_horizon`."""
+        href = self._href
+        self._horizon_before = (href.clock_s, href.halted, self._m_last, self._mu_s_last)
+        # halting: the reference's own clock stops while μS of the tick before > R_th
+        href.advance(dt, self._mu_s_last)
+        # FLA → μA, μS, m (fed the velocity the reference would have had); in aan mode m may
+        # fall at once but rise at most `rise` per second, over the horizon too: the FLA
+        # applies the limit (m_cap, its rise_offsets)
+        rise = self.cfg.mode_weight_rise_per_s if self.mode == "aan" else None
+        fla = self._fla
+        if rise is not None:
+            fla.m_cap[0] = self._m_last + rise * dt
+        hte_on = self._hte_on
+        if hte_on:
+            self._fla_horizon()  # μA, μS over the horizon; m into _mode_weight_h
+            mu_a = float(fla.mu_a[0])
+            mu_s = float(fla.mu_s[0])
+        else:
+            mu_a = mu_s = 0.0
+        if self.mode == "aan":
+            if not hte_on:
+                self._mode_weight_h.fill(1.0)
+                fla.limit_rise(self._mode_weight_h)
+            self._m_last = float(self._mode_weight_h[0])
+        elif self._uses_mpc:
+            self._mode_weight_h.fill(fixed_mode_weight(self.mode, self._p_a, self._p_s))
+        else:
+            self._mode_weight_h.fill(math.nan)
+        self._mu_a_now = mu_a
+        self._mu_s_last = mu_s
+
+    def _undo_horizon(self) -> None:
+        """Put back the state :meth:`_advance_horizon` changed: the reference as it was (its
+        buffers refilled), m and μS of the tick before (the FLA's buffers are refilled by
+        the next :meth:`_advance_horizon`)."""
+        clock_s, halted, m_last, mu_s_last = self._horizon_before
+        self._href.rewind(clock_s, halted)
+        self._m_last = m_last
+        self._mu_s_last = mu_s_last
+
+    def _drop_prepared_horizon(self) -> None:
+        """Forget the horizon prepared for the next tick (its inputs are about to change);
+        the next :meth:`control` computes it."""
+        if self._prepared_dt is not None:
+            self._prepared_dt = None
+            self._undo_horizon()
 
 
 def _merge(base: dict, update: dict) -> dict:
