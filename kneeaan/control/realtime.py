@@ -294,6 +294,11 @@ class Channel:
         return {"records": self.records.name, "events": self.events.name,
                 "commands": self.commands.name, "status": self._status_block.name}
 
+    def word(self, field: str) -> memoryview:
+        """The 8-byte integer status ``field`` as a one-element view (item 0 is the field as
+        a Python int; see ``SharedRecord.word``): the per-tick heartbeats and counters."""
+        return self._status_block.word(field)
+
     def get(self, field: str):
         """Read one status field."""
         value = self.status[field][0]
@@ -539,7 +544,12 @@ class RealtimeLoop:
         nan = float("nan")
 
         record = np.zeros((), RECORD_DTYPE)
-        supervisor_beat = status["supervisor_beat_ns"]  # a view: read once per tick
+        # the per-tick status fields as plain-int views (a numpy field access costs more)
+        supervisor_beat = channel.word("supervisor_beat_ns")
+        controller_beat = channel.word("controller_beat_ns")
+        ticks_word = channel.word("ticks")
+        late_word = channel.word("late_ticks")
+        overrun_word = channel.word("overrun_ticks")
         feedback = actuator.read()
         t_s = feedback.t_s
         law.start(feedback)
@@ -578,7 +588,7 @@ class RealtimeLoop:
                 # only) a loaded machine may starve the supervisor for any time: only its
                 # process going away ends the session (checked every 256 ticks)
                 if paced:
-                    lost = start_ns - int(supervisor_beat[0]) > heartbeat_timeout_ns
+                    lost = start_ns - supervisor_beat[0] > heartbeat_timeout_ns
                 else:
                     lost = not (tick & 255 or self.supervisor_alive())
                 if lost and not heartbeat_lost:
@@ -647,10 +657,10 @@ class RealtimeLoop:
                     self._wait_for_ring_space()
                 records.push(record)
                 self._forward_law_events()
-                status["controller_beat_ns"] = end_ns
-                status["ticks"] = tick + 1
-                status["late_ticks"] = late_ticks
-                status["overrun_ticks"] = overrun_ticks
+                controller_beat[0] = end_ns
+                ticks_word[0] = tick + 1
+                late_word[0] = late_ticks
+                overrun_word[0] = overrun_ticks
 
                 slot = tick % len(window)
                 window_sum += bad - window[slot]

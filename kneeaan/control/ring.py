@@ -60,14 +60,14 @@ class SharedRing:
             size = _HEADER_BYTES + capacity * self.dtype.itemsize
             self._shm = _create_block(size)
             self._owner = True
-            self._header = np.ndarray((_HEADER_BYTES // 8,), np.uint64, self._shm.buf, 0)
-            self._header[:] = 0
+            self._header = _words(self._shm, 0, _HEADER_BYTES, "Q")
+            self._shm.buf[:_HEADER_BYTES] = bytes(_HEADER_BYTES)
             self._header[1] = capacity  # stored once so the attaching side can size its view
         else:
             self._shm = shared_memory.SharedMemory(name=name)
             self._owner = False
-            self._header = np.ndarray((_HEADER_BYTES // 8,), np.uint64, self._shm.buf, 0)
-            capacity = int(self._header[1])
+            self._header = _words(self._shm, 0, _HEADER_BYTES, "Q")
+            capacity = self._header[1]
         self.capacity = int(capacity)
         self._slots = np.ndarray((self.capacity,), self.dtype, self._shm.buf, _HEADER_BYTES)
 
@@ -79,20 +79,21 @@ class SharedRing:
     @property
     def written(self) -> int:
         """Records published so far (including none of the dropped ones)."""
-        return int(self._header[_WRITTEN])
+        return self._header[_WRITTEN]
 
     @property
     def read_count(self) -> int:
         """Records consumed so far."""
-        return int(self._header[_READ])
+        return self._header[_READ]
 
     @property
     def dropped(self) -> int:
         """Records the producer dropped because the ring was full."""
-        return int(self._header[_DROPPED])
+        return self._header[_DROPPED]
 
     def __len__(self) -> int:
-        return self.written - self.read_count
+        header = self._header
+        return header[_WRITTEN] - header[_READ]
 
     def free(self) -> int:
         """Slots the producer can fill before it starts dropping."""
@@ -108,8 +109,8 @@ class SharedRing:
             The record to publish. Never blocks.
         """
         header = self._header
-        written = int(header[_WRITTEN])
-        if written - int(header[_READ]) >= self.capacity:
+        written = header[_WRITTEN]
+        if written - header[_READ] >= self.capacity:
             header[_DROPPED] += 1
             return False
         self._slots[written % self.capacity] = record
@@ -126,8 +127,8 @@ class SharedRing:
             A copy; k may be 0.
         """
         header = self._header
-        start = int(header[_READ])
-        count = int(header[_WRITTEN]) - start
+        start = header[_READ]
+        count = header[_WRITTEN] - start
         if max_records is not None:
             count = min(count, max_records)
         if count <= 0:
@@ -145,7 +146,7 @@ class SharedRing:
     def close(self) -> None:
         """Release this side's mapping (views into it become invalid)."""
         self._slots = None
-        self._header = None
+        self._header.release()
         self._shm.close()
 
     def unlink(self) -> None:
@@ -177,6 +178,19 @@ class SharedRecord:
         self.view = np.ndarray((1,), self.dtype, self._shm.buf, 0)
         if self._owner:
             self.view[:] = np.zeros(1, self.dtype)
+        self._words: list[memoryview] = []
+
+    def word(self, field: str) -> memoryview:
+        """A one-element view of the 8-byte integer ``field`` whose item 0 reads and writes
+        it as a Python int (no numpy scalar on the way: for the controller's per-tick
+        heartbeat and counters). Valid until :meth:`close`."""
+        dtype, offset = self.dtype.fields[field][:2]
+        if dtype.kind not in "iu" or dtype.itemsize != 8 or offset % 8:
+            raise ConfigError(f"SharedRecord.word: {field!r} is not an aligned 8-byte "
+                              f"integer field ({dtype})")
+        view = _words(self._shm, offset, 8, "q" if dtype.kind == "i" else "Q")
+        self._words.append(view)
+        return view
 
     @property
     def name(self) -> str:
@@ -186,11 +200,20 @@ class SharedRecord:
     def close(self) -> None:
         """Release this side's mapping."""
         self.view = None
+        for view in self._words:
+            view.release()
+        self._words = []
         self._shm.close()
 
     def unlink(self) -> None:
         """Destroy the block (creating side only)."""
         _unlink_owned(self._shm, self._owner)
+
+
+def _words(shm: shared_memory.SharedMemory, offset: int, size: int, fmt: str) -> memoryview:
+    """``size`` bytes of ``shm`` from ``offset`` as native 8-byte words (``fmt`` "q" or "Q"):
+    each item an aligned 8-byte load or store, read as a Python int."""
+    return shm.buf[offset:offset + size].cast(fmt)
 
 
 def _unlink_owned(shm: shared_memory.SharedMemory, owner: bool) -> None:
