@@ -395,6 +395,8 @@ class ControlLaw:
 
     def pop_events(self) -> list[tuple[float, str, str]]:
         """Events ``(t_s, kind, message)`` produced since the previous call, in time order."""
+        if not (self._events or self._safety.events):  # most ticks: nothing to merge
+            return []
         events = self._events + self._safety.pop_events()
         self._events = []
         events.sort(key=lambda e: e[0])
