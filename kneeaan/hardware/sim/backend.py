@@ -94,6 +94,9 @@ class SimBackend:
         self.condition = condition
         self.seed = int(seed)
         dt = settings.dt_s
+        self._dt = dt  # the settings' property, computed once
+        self._emg_rate_hz = settings.timing.emg_rate_hz
+        self._control_rate_hz = settings.timing.control_rate_hz
         self.plant_params = PAPER_EXO if subject is None else PAPER_EXO + subject.limb_params()
         self._plant = Plant(self.plant_params, settings)
         emg_seed, sensor_seed, behaviour_seed, electrode_seed = np.random.SeedSequence(
@@ -104,9 +107,11 @@ class SimBackend:
         self._synth = EmgSynthesizer(
             settings.timing.emg_rate_hz, N_EMG_CHANNELS, settings.emg, seed=emg_seed
         )
-        self._state = np.array([settings.initial_theta_rad, settings.initial_theta_dot_rad_s])
+        # the true joint state: angle (rad) and velocity (rad/s)
+        self._theta = float(settings.initial_theta_rad)
+        self._theta_dot = float(settings.initial_theta_dot_rad_s)
         self._sensors = JointSensors(
-            settings, np.random.default_rng(sensor_seed), *self._state.tolist()
+            settings, np.random.default_rng(sensor_seed), self._theta, self._theta_dot
         )
         if subject is None:
             self._muscles = None
@@ -117,14 +122,16 @@ class SimBackend:
             self._muscles = MuscleModel(subject.muscles, dt)
             self._behaviour = Behaviour(
                 subject.behaviour, dt, np.random.default_rng(behaviour_seed),
-                tuple(self._state.tolist()), self.plant_params.inertia,
+                (self._theta, self._theta_dot), self.plant_params.inertia,
             )
             self.emg_gains_mv = emg_gains_mv(subject)
             self._emg_drift = SlowFluctuation(
                 subject.muscles.emg_variability_time_constant_s, dt,
                 np.random.default_rng(electrode_seed), N_EMG_CHANNELS,
             )
+        self._emg_gains_mv = tuple(self.emg_gains_mv.tolist())
         self._emg_scale = self.emg_gains_mv.copy()
+        self._no_activation = np.zeros(N_EMG_CHANNELS)
         self._faults: list[ScheduledFault] = []
         self._tick = 0
         self._opened = False
@@ -151,38 +158,39 @@ class SimBackend:
     @property
     def t_s(self) -> float:
         """Backend clock, s (ticks × control period)."""
-        return self._tick * self.settings.dt_s
+        return self._tick * self._dt
 
     def advance(self, dt_s: float) -> None:
         """Integrate one control period (must equal the configured period)."""
         if not self._opened or self._closed:
             raise HardwareError("SimBackend.advance: call open() first (and not after close())")
-        dt = self.settings.dt_s
+        dt = self._dt
         if abs(dt_s - dt) > 1e-9 * dt:
             raise ConfigError(
                 f"SimBackend.advance: dt_s must be the control period {dt!r} s, got {dt_s!r}"
             )
-        t_start = self.t_s
-        push = self.settings.joint_limit_push_nm if self._fault_active("joint-limit") else 0.0
+        t_start = self._tick * dt
+        push = (self.settings.joint_limit_push_nm if self._fault_active("joint-limit", t_start)
+                else 0.0)
         if self._hand is not None:  # the therapist's hand (calibrate rom)
-            push += self._hand.torque(t_start, float(self._state[0]), float(self._state[1]))
+            push += self._hand.torque(t_start, self._theta, self._theta_dot)
         self._tau_external = push
-        velocity_start = float(self._state[1])
-        activation_start = self.activation
-        self._state = self._plant.step(
-            self._state, self.actuator.tau_e_applied, self.tau_h + push
+        velocity_start = self._theta_dot
+        activation_start = self._activation_now()
+        self._theta, self._theta_dot = self._plant.step(
+            self._theta, self._theta_dot, self.actuator.tau_e_applied, self.tau_h + push
         )
         self._tick += 1
         self._sample_sensors()
         if self._behaviour is not None:
-            theta, theta_dot = float(self._state[0]), float(self._state[1])
-            self._behaviour.feel(theta, theta_dot)
+            self._behaviour.feel(self._theta, self._theta_dot)
             intended = self._behaviour.step(self.condition)
-            self._muscles.step(self._muscles.drives_for_torque(intended), theta_dot)
+            self._muscles.step(self._muscles.drives_for_torque(intended), self._theta_dot)
             variability = self.subject.muscles.emg_amplitude_variability
-            self._emg_scale = self.emg_gains_mv * np.maximum(
-                0.0, 1.0 + variability * self._emg_drift.step()
-            )
+            self._emg_scale = np.array([
+                gain * max(0.0, 1.0 + variability * drift)
+                for gain, drift in zip(self._emg_gains_mv, self._emg_drift.step(), strict=True)
+            ])
         self._emit_emg(t_start, velocity_start, activation_start)
 
     def show_reference(self, theta_ref: float, theta_dot_ref: float) -> None:
@@ -205,8 +213,8 @@ class SimBackend:
             "tau_h": self.tau_h,
             "activation": self.activation,
             "tau_external": self._tau_external,
-            "theta": float(self._state[0]),
-            "theta_dot": float(self._state[1]),
+            "theta": self._theta,
+            "theta_dot": self._theta_dot,
         }
 
     def close(self) -> None:
@@ -239,37 +247,42 @@ class SimBackend:
     @property
     def activation(self) -> np.ndarray:
         """True (electrical) activations [extensor, flexor] now, in [0, 1]."""
-        if self._muscles is None:
-            return np.zeros(N_EMG_CHANNELS)
-        return self._muscles.activation.copy()
+        return self._activation_now().copy()
 
     # -- internals --------------------------------------------------------------------
 
+    def _activation_now(self) -> np.ndarray:
+        """The activations now, not to be changed (the muscles make a new array each tick)."""
+        return self._no_activation if self._muscles is None else self._muscles.activation
+
     def _fault_active(self, kind: str, t_s: float | None = None) -> bool:
+        if not self._faults:  # the usual case: nothing scheduled
+            return False
         t = self.t_s if t_s is None else t_s
         return any(f.kind == kind and f.active(t) for f in self._faults)
 
     def _sample_sensors(self) -> None:
         applied = self.actuator.tau_e_applied
-        theta, theta_dot, tau_measured = self._sensors.sample(float(self._state[0]), applied)
-        if self._fault_active("encoder-nan"):
+        theta, theta_dot, tau_measured = self._sensors.sample(self._theta, applied)
+        t_s = self._tick * self._dt
+        if self._fault_active("encoder-nan", t_s):
             theta, theta_dot = math.nan, math.nan
-        self.actuator.feedback = JointFeedback(self.t_s, theta, theta_dot, tau_measured, None)
+        self.actuator.feedback = JointFeedback(t_s, theta, theta_dot, tau_measured, None)
 
     def _emit_emg(self, t_start: float, velocity_start: float, activation_start) -> None:
-        fs = self.settings.timing.emg_rate_hz
-        rate = self.settings.timing.control_rate_hz
+        fs = self._emg_rate_hz
+        rate = self._control_rate_hz
         # Samples n at t = n/fs with t_start <= t < t_end (integer arithmetic: no drift).
         first = math.ceil((self._tick - 1) * fs / rate)
         end = math.ceil(self._tick * fs / rate)
         k = end - first
-        self.emg._set_clock(self.t_s)
+        self.emg._set_clock(self._tick * self._dt)
         if k <= 0:
             return
         t = np.arange(first, end) / fs
-        frac = ((t - t_start) / self.settings.dt_s)[:, None]
-        activation = activation_start + frac * (self.activation - activation_start)
-        velocity = velocity_start + frac[:, 0] * (float(self._state[1]) - velocity_start)
+        frac = (t - t_start) / self._dt
+        activation = activation_start + frac[:, None] * (self._activation_now() - activation_start)
+        velocity = velocity_start + frac * (self._theta_dot - velocity_start)
         disturbance = None
         if self._fault_active("emg-saturation", t_start):
             disturbance = np.full((k, N_EMG_CHANNELS), 2.0 * self.settings.emg.amplifier_range_mv)

@@ -33,6 +33,7 @@ shaped smoothly (``tanh`` of the velocity driving it); the effort fluctuates slo
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -53,17 +54,15 @@ class _DelayLine:
     """Fixed delay of a pair of values in whole ticks."""
 
     def __init__(self, delay_ticks: int, initial: tuple[float, float]) -> None:
-        self._buffer = np.tile(np.asarray(initial, dtype=float), (delay_ticks + 1, 1))
-        self._head = 0
+        # The pairs of the last delay_ticks + 1 pushes, oldest first.
+        pair = (float(initial[0]), float(initial[1]))
+        self._pairs = deque([pair] * (delay_ticks + 1), maxlen=delay_ticks + 1)
 
     def push(self, a: float, b: float) -> None:
-        self._head = (self._head + 1) % len(self._buffer)
-        self._buffer[self._head, 0] = a
-        self._buffer[self._head, 1] = b
+        self._pairs.append((a, b))
 
     def delayed(self) -> tuple[float, float]:
-        row = self._buffer[(self._head + 1) % len(self._buffer)]
-        return float(row[0]), float(row[1])
+        return self._pairs[0]
 
 
 #: Time constant with which the person's estimate of the reference's acceleration follows the
@@ -178,7 +177,7 @@ class Behaviour:
 
     def step(self, condition: str) -> float:
         """Update the intention for this tick; returns the intended net torque, N·m."""
-        variability = float(self._variability.step()[0])
+        variability = self._variability.step()[0]
         target = self._target_torque(condition)
         target *= max(0.0, 1.0 + self.params.effort_variability * variability)
         change = min(self._max_step_nm, max(-self._max_step_nm, target - self.intended_torque_nm))

@@ -15,6 +15,7 @@ import numpy as np
 from scipy import signal
 
 from kneeaan.hardware.base import JointFeedback
+from kneeaan.hardware.sim.fluctuation import NormalStream
 from kneeaan.hardware.sim.settings import SimulatorSettings
 from kneeaan.limits import SIMULATOR
 from kneeaan.model import KneeParams, rk4_step
@@ -74,23 +75,26 @@ class Plant:
         self._buffer.set_arg(2, memoryview(self._tau_other))
         self._buffer.set_res(0, memoryview(self._x_next))
 
-    def step(self, state: np.ndarray, tau_e: float, tau_other: float) -> np.ndarray:
-        """State ``[θ, θ̇]`` one tick later under torques held over the tick.
+    def step(self, theta: float, theta_dot: float, tau_e: float,
+             tau_other: float) -> tuple[float, float]:
+        """State ``(θ, θ̇)`` one tick later under torques held over the tick.
 
         Parameters
         ----------
-        state : ndarray, shape (2,)
-            ``[θ rad, θ̇ rad/s]`` now.
+        theta, theta_dot : float
+            Angle (rad) and velocity (rad/s) now.
         tau_e : float
             Exoskeleton torque, N·m.
         tau_other : float
             Human plus external torque, N·m.
         """
-        self._x[:] = state
+        self._x[0] = theta
+        self._x[1] = theta_dot
         self._tau_e[0] = tau_e
         self._tau_other[0] = tau_other
         self._trigger()
-        return self._x_next.copy()
+        theta_next, theta_dot_next = self._x_next.tolist()
+        return theta_next, theta_dot_next
 
 
 class JointSensors:
@@ -104,8 +108,9 @@ class JointSensors:
         self, settings: SimulatorSettings, rng: np.random.Generator, theta0: float,
         theta_dot0: float,
     ) -> None:
-        self._settings = settings
-        self._rng = rng
+        self._torque_noise = NormalStream(rng)
+        self._torque_noise_nm = settings.torque_noise_nm
+        self._torque_resolution_nm = settings.torque_resolution_nm
         self._dt = settings.dt_s
         self._angle_step = 2 * math.pi / settings.encoder_counts_per_rev
         b, a = signal.butter(1, settings.velocity_cutoff_hz, fs=settings.timing.control_rate_hz)
@@ -131,10 +136,10 @@ class JointSensors:
         self._filtered = self._b0 * raw + self._b1 * self._raw_prev - self._a1 * self._filtered
         self._theta_prev = theta_q
         self._raw_prev = raw
-        s = self._settings
-        tau = tau_e_applied + s.torque_noise_nm * float(self._rng.standard_normal())
-        if s.torque_resolution_nm > 0:
-            tau = round(tau / s.torque_resolution_nm) * s.torque_resolution_nm
+        tau = tau_e_applied + self._torque_noise_nm * self._torque_noise.draw()
+        resolution = self._torque_resolution_nm
+        if resolution > 0:
+            tau = round(tau / resolution) * resolution
         return theta_q, self._filtered, tau
 
 

@@ -14,6 +14,7 @@ over the subject's working range gives the subject's HTE gains ``a1``, ``a2``.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -39,14 +40,15 @@ def activation_for_fraction(fraction, shape: float):
     return np.log1p(y * math.expm1(shape)) / shape
 
 
-def _fraction(activation: float, shape: float) -> float:
-    """Scalar ``torque_fraction`` (the per-tick path)."""
-    return math.expm1(shape * activation) / math.expm1(shape)
+def _fraction(activation: float, shape: float, full_fraction: float) -> float:
+    """Scalar ``torque_fraction`` (the per-tick path); ``full_fraction`` is ``e^A − 1``."""
+    return math.expm1(shape * activation) / full_fraction
 
 
-def _activation(fraction: float, shape: float) -> float:
-    """Scalar ``activation_for_fraction`` (the per-tick path)."""
-    return math.log1p(min(1.0, max(0.0, fraction)) * math.expm1(shape)) / shape
+def _activation(fraction: float, shape: float, full_fraction: float) -> float:
+    """Scalar ``activation_for_fraction`` (the per-tick path); ``full_fraction`` is
+    ``e^A − 1``."""
+    return math.log1p(min(1.0, max(0.0, fraction)) * full_fraction) / shape
 
 
 def linear_fit_slope(shape: float, max_activation: float, n: int = 401) -> float:
@@ -101,26 +103,30 @@ class MuscleModel:
     def __init__(self, params: MuscleParams, dt_s: float) -> None:
         self.params = params
         self._dt = dt_s
-        self._max = np.array([params.extensor_max_torque_nm, params.flexor_max_torque_nm])
+        shape = params.torque_shape
+        self._shape = shape
+        self._full_fraction = math.expm1(shape)  # e^A − 1, the denominator of f(a)
+        self._max = (float(params.extensor_max_torque_nm), float(params.flexor_max_torque_nm))
         self._alpha_up = -math.expm1(-dt_s / params.activation_time_constant_s)
         self._alpha_down = -math.expm1(-dt_s / params.deactivation_time_constant_s)
         ext_rest = params.rest_activation
-        flex_rest_fraction = self._max[0] * torque_fraction(ext_rest, params.torque_shape)
-        flex_rest = float(
-            activation_for_fraction(flex_rest_fraction / self._max[1], params.torque_shape)
-        )
+        flex_rest_fraction = self._max[0] * torque_fraction(ext_rest, shape)
+        flex_rest = float(activation_for_fraction(flex_rest_fraction / self._max[1], shape))
         self.rest_drive = np.array([ext_rest, flex_rest])
-        self._rest_fraction = torque_fraction(self.rest_drive, params.torque_shape)
+        self._rest_drive = (float(ext_rest), flex_rest)
+        self._rest_fraction = tuple(torque_fraction(self.rest_drive, shape).tolist())
+        #: Activations [extensor, flexor] now, in [0, 1]; a new array every step (an array
+        #: once handed out is never changed).
         self.activation = self.rest_drive.copy()
-        self._delay_ticks = int(round(params.electromechanical_delay_s / dt_s))
-        self._delay_line = np.tile(self.activation, (self._delay_ticks + 1, 1))
-        self._head = 0
+        delay_ticks = int(round(params.electromechanical_delay_s / dt_s))
+        # The activations of the last delay_ticks + 1 steps, oldest first.
+        self._delay_line = deque([self.activation] * (delay_ticks + 1), maxlen=delay_ticks + 1)
         self.tau_h = 0.0
 
     @property
     def delayed_activation(self) -> np.ndarray:
         """Activation ``electromechanical_delay_s`` ago: what makes the torque now."""
-        return self._delay_line[(self._head + 1) % len(self._delay_line)]
+        return self._delay_line[0]
 
     def torque(self, theta_dot: float) -> float:
         """Net muscle torque at the knee, N·m (positive = extension), at joint velocity
@@ -131,39 +137,46 @@ class MuscleModel:
         """
         p = self.params
         effect = p.force_velocity_gain * math.tanh(theta_dot / p.force_velocity_scale_rad_s)
-        fraction = torque_fraction(self.delayed_activation, p.torque_shape)
-        voluntary = fraction - self._rest_fraction
-        ext = self._max[0] * (self._rest_fraction[0] + voluntary[0] * (1.0 - effect))
-        flex = self._max[1] * (self._rest_fraction[1] + voluntary[1] * (1.0 + effect))
-        return float(ext - flex)
+        # torque_fraction of the pair, as one array operation (the same f(a) the rest of
+        # the model uses)
+        ext_fraction, flex_fraction = (
+            np.expm1(self._shape * self._delay_line[0]) / self._full_fraction
+        ).tolist()
+        ext_rest, flex_rest = self._rest_fraction
+        ext = self._max[0] * (ext_rest + (ext_fraction - ext_rest) * (1.0 - effect))
+        flex = self._max[1] * (flex_rest + (flex_fraction - flex_rest) * (1.0 + effect))
+        return ext - flex
 
-    def drives_for_torque(self, tau_intended_nm: float) -> np.ndarray:
-        """Neural drives [extensor, flexor] that aim for a net torque, with co-contraction.
+    def drives_for_torque(self, tau_intended_nm: float) -> tuple[float, float]:
+        """Neural drives (extensor, flexor) that aim for a net torque, with co-contraction.
 
         The agonist's drive makes up for the antagonist's co-contraction torque; both are
         limited to full activation (limited strength).
         """
-        p = self.params
+        shape, full = self._shape, self._full_fraction
         agonist = 0 if tau_intended_nm >= 0 else 1
         antagonist = 1 - agonist
         magnitude = abs(tau_intended_nm)
-        max_agonist = float(self._max[agonist])
-        first_guess = _activation(magnitude / max_agonist, p.torque_shape)
-        drive = np.empty(2)
-        drive[antagonist] = max(self.rest_drive[antagonist], p.co_contraction * first_guess)
-        antagonist_torque = self._max[antagonist] * _fraction(drive[antagonist], p.torque_shape)
-        drive[agonist] = max(
-            self.rest_drive[agonist],
-            _activation((magnitude + antagonist_torque) / max_agonist, p.torque_shape),
+        max_agonist = self._max[agonist]
+        first_guess = _activation(magnitude / max_agonist, shape, full)
+        antagonist_drive = max(self._rest_drive[antagonist],
+                               self.params.co_contraction * first_guess)
+        antagonist_torque = self._max[antagonist] * _fraction(antagonist_drive, shape, full)
+        agonist_drive = max(
+            self._rest_drive[agonist],
+            _activation((magnitude + antagonist_torque) / max_agonist, shape, full),
         )
-        return drive
+        if agonist == 0:
+            return agonist_drive, antagonist_drive
+        return antagonist_drive, agonist_drive
 
-    def step(self, drive: np.ndarray, theta_dot: float) -> None:
-        """Advance the activation dynamics by one tick toward ``drive`` (each in [0, 1]) and
-        update ``tau_h`` (N·m, held over the next tick) at joint velocity ``theta_dot``."""
-        a = self.activation
-        alpha = np.where(drive > a, self._alpha_up, self._alpha_down)
-        self.activation = a + alpha * (np.clip(drive, 0.0, 1.0) - a)
-        self._head = (self._head + 1) % len(self._delay_line)
-        self._delay_line[self._head] = self.activation
+    def step(self, drive: tuple[float, float], theta_dot: float) -> None:
+        """Advance the activation dynamics by one tick toward ``drive`` (extensor, flexor;
+        each clipped to [0, 1]) and update ``tau_h`` (N·m, held over the next tick) at
+        joint velocity ``theta_dot``."""
+        self.activation = np.array([
+            a + (self._alpha_up if u > a else self._alpha_down) * (min(1.0, max(0.0, u)) - a)
+            for a, u in zip(self.activation.tolist(), drive, strict=True)
+        ])
+        self._delay_line.append(self.activation)
         self.tau_h = self.torque(theta_dot)
