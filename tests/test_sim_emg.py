@@ -78,6 +78,28 @@ def test_signal_does_not_depend_on_chunking():
     assert not np.array_equal(EmgSynthesizer(FS, 2, seed=8).synthesize(envelope), whole)
 
 
+def test_float_path_gives_the_array_path_samples():
+    """``synthesize_flat`` (the backend's per-tick path) gives ``synthesize``'s numbers bit
+    for bit: chunks across block boundaries, motion artefact, disturbance, clipping, NaN."""
+    settings = EmgSettings(block_samples=64, amplifier_range_mv=0.2)
+    rng = np.random.default_rng(1)
+    arrays = EmgSynthesizer(FS, 2, settings, seed=4)
+    floats = EmgSynthesizer(FS, 2, settings, seed=4)
+    for k in [0, 5, 4, 64, 1, 130, 4, 3, 0, 60, 5]:
+        envelope = rng.uniform(0.0, 0.3, (k, 2))
+        velocity = rng.normal(0.0, 3.0, k) if k % 2 else None
+        velocity_list = None if velocity is None else velocity.tolist()
+        disturbance = [0.5, -0.1] if k == 3 else None
+        if k == 60:
+            envelope[7, 1] = np.nan
+        expected = arrays.synthesize(
+            envelope, velocity, None if disturbance is None else np.tile(disturbance, (k, 1)))
+        got = floats.synthesize_flat(envelope.ravel().tolist(), velocity_list, disturbance)
+        assert np.array(got).reshape(k, 2).tobytes() == expected.tobytes()
+        assert floats.next_index == arrays.next_index
+    assert np.isnan(expected[7, 1]) and np.abs(expected).max() > 0.19
+
+
 def test_amplifier_clips_at_its_range():
     synth = EmgSynthesizer(FS, 1, EmgSettings(amplifier_range_mv=0.1), seed=0)
     raw = synth.synthesize(np.full((4096, 1), 0.2))

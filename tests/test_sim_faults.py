@@ -35,6 +35,23 @@ def _run(backend, seconds):
                                                             kd_nm_s_per_rad=6.0))
 
 
+def test_a_scheduled_fault_changes_nothing_before_it_starts():
+    """The backend skips the fault checks when none is scheduled: with one scheduled, every
+    record and EMG sample before it starts is the same, bit for bit."""
+    records = {}
+    for fault in (None, "emg-saturation"):
+        backend = _backend(fault, at_s=0.5, duration_s=0.1, condition="EA")
+        records[fault] = _run(backend, 0.6)
+    before = records[None]["t"] < 0.5
+    for name in records[None].dtype.names:
+        if name not in ("compute_time",):
+            assert records[None][name][before].tobytes() == \
+                records["emg-saturation"][name][before].tobytes(), name
+    after = ~before & (records[None]["emg_count"] > 0)
+    assert not np.array_equal(records[None]["emg_raw"][after],
+                              records["emg-saturation"]["emg_raw"][after])
+
+
 def test_emg_dropout_goes_stale_after_the_timeout_and_can_resume():
     backend = _backend("emg-dropout", 1.0, duration_s=0.5)
     timeout = backend.settings.emg_stale_timeout_s

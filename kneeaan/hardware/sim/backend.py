@@ -129,9 +129,9 @@ class SimBackend:
                 subject.muscles.emg_variability_time_constant_s, dt,
                 np.random.default_rng(electrode_seed), N_EMG_CHANNELS,
             )
-        self._emg_gains_mv = tuple(self.emg_gains_mv.tolist())
-        self._emg_scale = self.emg_gains_mv.copy()
-        self._no_activation = np.zeros(N_EMG_CHANNELS)
+        self._emg_gains_mv = self.emg_gains_mv.tolist()
+        self._emg_scale = self._emg_gains_mv  # mV per unit activation, this tick
+        self._no_activation = (0.0,) * N_EMG_CHANNELS
         self._faults: list[ScheduledFault] = []
         self._tick = 0
         self._opened = False
@@ -187,10 +187,10 @@ class SimBackend:
             intended = self._behaviour.step(self.condition)
             self._muscles.step(self._muscles.drives_for_torque(intended), self._theta_dot)
             variability = self.subject.muscles.emg_amplitude_variability
-            self._emg_scale = np.array([
+            self._emg_scale = [
                 gain * max(0.0, 1.0 + variability * drift)
                 for gain, drift in zip(self._emg_gains_mv, self._emg_drift.step(), strict=True)
-            ])
+            ]
         self._emit_emg(t_start, velocity_start, activation_start)
 
     def show_reference(self, theta_ref: float, theta_dot_ref: float) -> None:
@@ -247,12 +247,12 @@ class SimBackend:
     @property
     def activation(self) -> np.ndarray:
         """True (electrical) activations [extensor, flexor] now, in [0, 1]."""
-        return self._activation_now().copy()
+        return np.array(self._activation_now())
 
     # -- internals --------------------------------------------------------------------
 
-    def _activation_now(self) -> np.ndarray:
-        """The activations now, not to be changed (the muscles make a new array each tick)."""
+    def _activation_now(self) -> tuple[float, ...]:
+        """True (electrical) activations (extensor, flexor) now, in [0, 1]."""
         return self._no_activation if self._muscles is None else self._muscles.activation
 
     def _fault_active(self, kind: str, t_s: float | None = None) -> bool:
@@ -269,7 +269,8 @@ class SimBackend:
             theta, theta_dot = math.nan, math.nan
         self.actuator.feedback = JointFeedback(t_s, theta, theta_dot, tau_measured, None)
 
-    def _emit_emg(self, t_start: float, velocity_start: float, activation_start) -> None:
+    def _emit_emg(self, t_start: float, velocity_start: float,
+                  activation_start: tuple[float, ...]) -> None:
         fs = self._emg_rate_hz
         rate = self._control_rate_hz
         # Samples n at t = n/fs with t_start <= t < t_end (integer arithmetic: no drift).
@@ -279,15 +280,22 @@ class SimBackend:
         self.emg._set_clock(self._tick * self._dt)
         if k <= 0:
             return
-        t = np.arange(first, end) / fs
-        frac = (t - t_start) / self._dt
-        activation = activation_start + frac[:, None] * (self._activation_now() - activation_start)
-        velocity = velocity_start + frac * (self._theta_dot - velocity_start)
         disturbance = None
         if self._fault_active("emg-saturation", t_start):
-            disturbance = np.full((k, N_EMG_CHANNELS), 2.0 * self.settings.emg.amplifier_range_mv)
-        raw = self._synth.synthesize(activation * self._emg_scale, velocity, disturbance)
+            disturbance = [2.0 * self.settings.emg.amplifier_range_mv] * N_EMG_CHANNELS
+        # Activation and velocity move linearly over the tick. Four or five samples a tick:
+        # in Python floats, as numpy's cost per call is larger than the arithmetic.
+        t = [n / fs for n in range(first, end)]
+        fractions = [(t_n - t_start) / self._dt for t_n in t]  # of the tick, in [0, 1)
+        channels = [(a0, a1 - a0, scale) for a0, a1, scale in
+                    zip(activation_start, self._activation_now(), self._emg_scale, strict=True)]
+        envelope = [(a0 + frac * change) * scale for frac in fractions
+                    for a0, change, scale in channels]  # sample by sample, channel by channel
+        velocity_change = self._theta_dot - velocity_start
+        velocity = [velocity_start + frac * velocity_change for frac in fractions]
+        raw = self._synth.synthesize_flat(envelope, velocity, disturbance)
         if not self._fault_active("emg-dropout", t_start):
             # the amplifier's samples are float32, as an LSL stream carries them and the
             # session log stores them: a log then holds exactly what the controller read
-            self.emg._deliver(t, raw.astype(np.float32).astype(np.float64))
+            samples = np.array(raw, dtype=np.float32).astype(np.float64)
+            self.emg._deliver(np.array(t), samples.reshape(k, N_EMG_CHANNELS))

@@ -102,6 +102,15 @@ class JointSensors:
 
     The velocity is the difference quotient of the quantised angle through a first-order
     Butterworth low-pass (designed by scipy, run one sample per tick).
+
+    Parameters
+    ----------
+    settings : SimulatorSettings
+        Encoder resolution, velocity cut-off, torque noise and resolution.
+    rng : numpy.random.Generator
+        Source of the torque noise (owned by the sensors: see ``NormalStream``).
+    theta0, theta_dot0 : float
+        Joint angle (rad) and velocity (rad/s) at the start.
     """
 
     def __init__(

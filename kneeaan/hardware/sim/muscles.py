@@ -115,16 +115,15 @@ class MuscleModel:
         self.rest_drive = np.array([ext_rest, flex_rest])
         self._rest_drive = (float(ext_rest), flex_rest)
         self._rest_fraction = tuple(torque_fraction(self.rest_drive, shape).tolist())
-        #: Activations [extensor, flexor] now, in [0, 1]; a new array every step (an array
-        #: once handed out is never changed).
-        self.activation = self.rest_drive.copy()
+        #: Activations (extensor, flexor) now, in [0, 1].
+        self.activation: tuple[float, float] = self._rest_drive
         delay_ticks = int(round(params.electromechanical_delay_s / dt_s))
         # The activations of the last delay_ticks + 1 steps, oldest first.
         self._delay_line = deque([self.activation] * (delay_ticks + 1), maxlen=delay_ticks + 1)
         self.tau_h = 0.0
 
     @property
-    def delayed_activation(self) -> np.ndarray:
+    def delayed_activation(self) -> tuple[float, float]:
         """Activation ``electromechanical_delay_s`` ago: what makes the torque now."""
         return self._delay_line[0]
 
@@ -137,11 +136,11 @@ class MuscleModel:
         """
         p = self.params
         effect = p.force_velocity_gain * math.tanh(theta_dot / p.force_velocity_scale_rad_s)
-        # torque_fraction of the pair, as one array operation (the same f(a) the rest of
-        # the model uses)
-        ext_fraction, flex_fraction = (
-            np.expm1(self._shape * self._delay_line[0]) / self._full_fraction
-        ).tolist()
+        # torque_fraction of the pair: e^{A·a} − 1 as one array operation, the np.expm1
+        # the rest of the model uses (math.expm1 need not round the same way)
+        ext_expm1, flex_expm1 = np.expm1([self._shape * a for a in self._delay_line[0]]).tolist()
+        ext_fraction = ext_expm1 / self._full_fraction
+        flex_fraction = flex_expm1 / self._full_fraction
         ext_rest, flex_rest = self._rest_fraction
         ext = self._max[0] * (ext_rest + (ext_fraction - ext_rest) * (1.0 - effect))
         flex = self._max[1] * (flex_rest + (flex_fraction - flex_rest) * (1.0 + effect))
@@ -174,9 +173,10 @@ class MuscleModel:
         """Advance the activation dynamics by one tick toward ``drive`` (extensor, flexor;
         each clipped to [0, 1]) and update ``tau_h`` (N·m, held over the next tick) at
         joint velocity ``theta_dot``."""
-        self.activation = np.array([
+        ext, flex = (
             a + (self._alpha_up if u > a else self._alpha_down) * (min(1.0, max(0.0, u)) - a)
-            for a, u in zip(self.activation.tolist(), drive, strict=True)
-        ])
+            for a, u in zip(self.activation, drive, strict=True)
+        )
+        self.activation = (ext, flex)
         self._delay_line.append(self.activation)
         self.tau_h = self.torque(theta_dot)
