@@ -21,6 +21,7 @@ from kneeaan.hardware.sim.emg_synth import EmgSynthesizer
 from kneeaan.hardware.sim.faults import ScheduledFault, make_fault
 from kneeaan.hardware.sim.fluctuation import SlowFluctuation
 from kneeaan.hardware.sim.muscles import MuscleModel, emg_gains_mv
+from kneeaan.hardware.sim.scalar import at_least
 from kneeaan.hardware.sim.settings import SimulatorSettings
 from kneeaan.hardware.sim.subjects import VirtualSubject
 
@@ -188,7 +189,7 @@ class SimBackend:
             self._muscles.step(self._muscles.drives_for_torque(intended), self._theta_dot)
             variability = self.subject.muscles.emg_amplitude_variability
             self._emg_scale = [
-                gain * max(0.0, 1.0 + variability * drift)
+                gain * at_least(1.0 + variability * drift, 0.0)
                 for gain, drift in zip(self._emg_gains_mv, self._emg_drift.step(), strict=True)
             ]
         self._emit_emg(t_start, velocity_start, activation_start)

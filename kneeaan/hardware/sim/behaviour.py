@@ -38,6 +38,7 @@ from collections import deque
 import numpy as np
 
 from kneeaan.hardware.sim.fluctuation import SlowFluctuation
+from kneeaan.hardware.sim.scalar import at_least, clamp
 from kneeaan.hardware.sim.subjects import BehaviourParams
 
 #: For each condition: (kind, direction) with direction +1 = extension, −1 = flexion.
@@ -72,7 +73,7 @@ _ACCELERATION_TIME_CONSTANT_S = 0.05
 
 def _gate(x: float) -> float:
     """Smooth one-sided engagement in [0, 1): ``max(0, tanh(x))``."""
-    return max(0.0, math.tanh(x))
+    return at_least(math.tanh(x), 0.0)
 
 
 class Behaviour:
@@ -152,11 +153,11 @@ class Behaviour:
         limit = p.assist_peak_torque_nm * strength
         error = theta_target - theta_now
         rate = limit / (p.effort_error_scale_rad * p.effort_time_constant_s)  # N·m/(rad·s)
-        self._effort_nm = min(limit, max(-limit, self._effort_nm + rate * error * self._dt))
+        self._effort_nm = clamp(self._effort_nm + rate * error * self._dt, -limit, limit)
         bias = direction * p.assist_bias_fraction * limit
         torque = (bias + self._effort_nm + self._stiffness * error
                   + self._damping * (theta_dot_target - theta_dot_felt))
-        return engagement * min(limit, max(-limit, torque))
+        return engagement * clamp(torque, -limit, limit)
 
     def _target_torque(self, condition: str) -> float:
         kind, direction = _CONDITION_EFFORT[condition]
@@ -179,7 +180,7 @@ class Behaviour:
         """Update the intention for this tick; returns the intended net torque, N·m."""
         variability = self._variability.step()[0]
         target = self._target_torque(condition)
-        target *= max(0.0, 1.0 + self.params.effort_variability * variability)
-        change = min(self._max_step_nm, max(-self._max_step_nm, target - self.intended_torque_nm))
+        target *= at_least(1.0 + self.params.effort_variability * variability, 0.0)
+        change = clamp(target - self.intended_torque_nm, -self._max_step_nm, self._max_step_nm)
         self.intended_torque_nm += change
         return self.intended_torque_nm

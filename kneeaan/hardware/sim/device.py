@@ -16,6 +16,7 @@ from scipy import signal
 
 from kneeaan.hardware.base import JointFeedback
 from kneeaan.hardware.sim.fluctuation import NormalStream
+from kneeaan.hardware.sim.scalar import clamp
 from kneeaan.hardware.sim.settings import SimulatorSettings
 from kneeaan.limits import SIMULATOR
 from kneeaan.model import KneeParams, rk4_step
@@ -175,7 +176,7 @@ class SimActuator:
         tau = float(tau_e_nm)
         if not math.isfinite(tau):
             tau = 0.0
-        self.tau_e_applied = min(self.torque_limit_nm, max(-self.torque_limit_nm, tau))
+        self.tau_e_applied = clamp(tau, -self.torque_limit_nm, self.torque_limit_nm)
 
     def relax(self) -> None:
         """Zero torque."""

@@ -202,15 +202,16 @@ class EmgSynthesizer:
         first, end = self._pos * n_ch, (self._pos + k) * n_ch
         self._pos += k
         self.next_index += k
-        carrier, wander, electrode_noise, mains = (part[first:end] for part in self._block_floats)
+        carrier, wander, electrode_noise, mains = self._block_floats
         # _electrode_signal_mv, written out (a call per value costs more than the sum)
         raw = [c * (e / RECTIFIED_MEAN_PER_RMS) + w + n + h for c, e, w, n, h in
-               zip(carrier, envelope_mv, wander, electrode_noise, mains, strict=True)]
+               zip(carrier[first:end], envelope_mv, wander[first:end],
+                   electrode_noise[first:end], mains[first:end], strict=True)]
         if velocity_rad_s is not None:
-            motion = [self._motion_mv_per_rad_s * v for v in velocity_rad_s for _ in range(n_ch)]
-            raw = [x + m for x, m in zip(raw, motion, strict=True)]
+            motion = [self._motion_mv_per_rad_s * v for v in velocity_rad_s]
+            raw = [x + motion[i // n_ch] for i, x in enumerate(raw)]
         if disturbance_mv is not None:
-            raw = [x + d for x, d in zip(raw, disturbance_mv * k, strict=True)]
+            raw = [x + disturbance_mv[i % n_ch] for i, x in enumerate(raw)]
         limit = self._range_mv
         return [-limit if x < -limit else limit if x > limit else x for x in raw]
 

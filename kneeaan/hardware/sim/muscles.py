@@ -18,6 +18,7 @@ from collections import deque
 
 import numpy as np
 
+from kneeaan.hardware.sim.scalar import at_least, clamp
 from kneeaan.hardware.sim.subjects import MuscleParams, VirtualSubject
 
 
@@ -48,7 +49,7 @@ def _fraction(activation: float, shape: float, full_fraction: float) -> float:
 def _activation(fraction: float, shape: float, full_fraction: float) -> float:
     """Scalar ``activation_for_fraction`` (the per-tick path); ``full_fraction`` is
     ``e^A − 1``."""
-    return math.log1p(min(1.0, max(0.0, fraction)) * full_fraction) / shape
+    return math.log1p(clamp(fraction, 0.0, 1.0) * full_fraction) / shape
 
 
 def linear_fit_slope(shape: float, max_activation: float, n: int = 401) -> float:
@@ -158,25 +159,29 @@ class MuscleModel:
         magnitude = abs(tau_intended_nm)
         max_agonist = self._max[agonist]
         first_guess = _activation(magnitude / max_agonist, shape, full)
-        antagonist_drive = max(self._rest_drive[antagonist],
-                               self.params.co_contraction * first_guess)
+        antagonist_drive = at_least(self.params.co_contraction * first_guess,
+                                    self._rest_drive[antagonist])
         antagonist_torque = self._max[antagonist] * _fraction(antagonist_drive, shape, full)
-        agonist_drive = max(
-            self._rest_drive[agonist],
+        agonist_drive = at_least(
             _activation((magnitude + antagonist_torque) / max_agonist, shape, full),
+            self._rest_drive[agonist],
         )
         if agonist == 0:
             return agonist_drive, antagonist_drive
         return antagonist_drive, agonist_drive
 
+    def _toward(self, activation: float, drive: float) -> float:
+        """One tick of first-order activation dynamics from ``activation`` toward ``drive``
+        (clipped to [0, 1]), faster up than down."""
+        alpha = self._alpha_up if drive > activation else self._alpha_down
+        return activation + alpha * (clamp(drive, 0.0, 1.0) - activation)
+
     def step(self, drive: tuple[float, float], theta_dot: float) -> None:
         """Advance the activation dynamics by one tick toward ``drive`` (extensor, flexor;
         each clipped to [0, 1]) and update ``tau_h`` (N·m, held over the next tick) at
         joint velocity ``theta_dot``."""
-        ext, flex = (
-            a + (self._alpha_up if u > a else self._alpha_down) * (min(1.0, max(0.0, u)) - a)
-            for a, u in zip(self.activation, drive, strict=True)
-        )
-        self.activation = (ext, flex)
+        ext, flex = self.activation
+        ext_drive, flex_drive = drive
+        self.activation = (self._toward(ext, ext_drive), self._toward(flex, flex_drive))
         self._delay_line.append(self.activation)
         self.tau_h = self.torque(theta_dot)
