@@ -97,7 +97,9 @@ def test_float_path_gives_the_array_path_samples():
         got = floats.synthesize_flat(envelope.ravel().tolist(), velocity_list, disturbance)
         assert np.array(got).reshape(k, 2).tobytes() == expected.tobytes()
         assert floats.next_index == arrays.next_index
-    assert np.isnan(expected[7, 1]) and np.abs(expected).max() > 0.19
+        if k == 60:
+            assert np.isnan(expected[7, 1])
+            assert np.nanmax(np.abs(expected)) == 0.2  # clipped
 
 
 def test_amplifier_clips_at_its_range():

@@ -103,7 +103,6 @@ class MuscleModel:
 
     def __init__(self, params: MuscleParams, dt_s: float) -> None:
         self.params = params
-        self._dt = dt_s
         shape = params.torque_shape
         self._shape = shape
         self._full_fraction = math.expm1(shape)  # e^A − 1, the denominator of f(a)
@@ -139,7 +138,9 @@ class MuscleModel:
         effect = p.force_velocity_gain * math.tanh(theta_dot / p.force_velocity_scale_rad_s)
         # torque_fraction of the pair: e^{A·a} − 1 as one array operation, the np.expm1
         # the rest of the model uses (math.expm1 need not round the same way)
-        ext_expm1, flex_expm1 = np.expm1([self._shape * a for a in self._delay_line[0]]).tolist()
+        ext_delayed, flex_delayed = self.delayed_activation
+        ext_expm1, flex_expm1 = np.expm1([self._shape * ext_delayed,
+                                          self._shape * flex_delayed]).tolist()
         ext_fraction = ext_expm1 / self._full_fraction
         flex_fraction = flex_expm1 / self._full_fraction
         ext_rest, flex_rest = self._rest_fraction
