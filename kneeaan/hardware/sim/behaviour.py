@@ -33,10 +33,12 @@ shaped smoothly (``tanh`` of the velocity driving it); the effort fluctuates slo
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
 from kneeaan.hardware.sim.fluctuation import SlowFluctuation
+from kneeaan.hardware.sim.scalar import at_least, clamp
 from kneeaan.hardware.sim.subjects import BehaviourParams
 
 #: For each condition: (kind, direction) with direction +1 = extension, −1 = flexion.
@@ -53,17 +55,15 @@ class _DelayLine:
     """Fixed delay of a pair of values in whole ticks."""
 
     def __init__(self, delay_ticks: int, initial: tuple[float, float]) -> None:
-        self._buffer = np.tile(np.asarray(initial, dtype=float), (delay_ticks + 1, 1))
-        self._head = 0
+        # The pairs of the last delay_ticks + 1 pushes, oldest first.
+        pair = (float(initial[0]), float(initial[1]))
+        self._pairs = deque([pair] * (delay_ticks + 1), maxlen=delay_ticks + 1)
 
     def push(self, a: float, b: float) -> None:
-        self._head = (self._head + 1) % len(self._buffer)
-        self._buffer[self._head, 0] = a
-        self._buffer[self._head, 1] = b
+        self._pairs.append((a, b))
 
     def delayed(self) -> tuple[float, float]:
-        row = self._buffer[(self._head + 1) % len(self._buffer)]
-        return float(row[0]), float(row[1])
+        return self._pairs[0]
 
 
 #: Time constant with which the person's estimate of the reference's acceleration follows the
@@ -73,7 +73,7 @@ _ACCELERATION_TIME_CONSTANT_S = 0.05
 
 def _gate(x: float) -> float:
     """Smooth one-sided engagement in [0, 1): ``max(0, tanh(x))``."""
-    return max(0.0, math.tanh(x))
+    return at_least(math.tanh(x), 0.0)
 
 
 class Behaviour:
@@ -153,11 +153,11 @@ class Behaviour:
         limit = p.assist_peak_torque_nm * strength
         error = theta_target - theta_now
         rate = limit / (p.effort_error_scale_rad * p.effort_time_constant_s)  # N·m/(rad·s)
-        self._effort_nm = min(limit, max(-limit, self._effort_nm + rate * error * self._dt))
+        self._effort_nm = clamp(self._effort_nm + rate * error * self._dt, -limit, limit)
         bias = direction * p.assist_bias_fraction * limit
         torque = (bias + self._effort_nm + self._stiffness * error
                   + self._damping * (theta_dot_target - theta_dot_felt))
-        return engagement * min(limit, max(-limit, torque))
+        return engagement * clamp(torque, -limit, limit)
 
     def _target_torque(self, condition: str) -> float:
         kind, direction = _CONDITION_EFFORT[condition]
@@ -178,9 +178,9 @@ class Behaviour:
 
     def step(self, condition: str) -> float:
         """Update the intention for this tick; returns the intended net torque, N·m."""
-        variability = float(self._variability.step()[0])
+        variability = self._variability.step()[0]
         target = self._target_torque(condition)
-        target *= max(0.0, 1.0 + self.params.effort_variability * variability)
-        change = min(self._max_step_nm, max(-self._max_step_nm, target - self.intended_torque_nm))
+        target *= at_least(1.0 + self.params.effort_variability * variability, 0.0)
+        change = clamp(target - self.intended_torque_nm, -self._max_step_nm, self._max_step_nm)
         self.intended_torque_nm += change
         return self.intended_torque_nm
