@@ -112,7 +112,7 @@ def test_a_forgotten_complete_tick_is_run_by_the_next_control_without_emg():
 
 
 def _drive_skipping(law: ControlLaw, condition: str, *, prepared: bool, skip_at=(),
-                    parameter_at=None, adaptation_ticks: int = TICKS) -> np.ndarray:
+                    parameter_at=None, ticks: int = TICKS) -> np.ndarray:
     """Two-phase ticks on the simulator; at the ticks in ``skip_at`` the backend advances
     three periods (two deadlines skipped); at ``parameter_at = (tick, name, value)`` a
     run-time parameter changes between ticks. ``prepared=False`` drops the horizon the
@@ -120,9 +120,9 @@ def _drive_skipping(law: ControlLaw, condition: str, *, prepared: bool, skip_at=
     backend = SimBackend(SIM, SUBJECT, condition, seed=4)
     backend.open()
     period = 1.0 / law.cfg.rate_hz
-    records = np.zeros(adaptation_ticks, RECORD_DTYPE)
+    records = np.zeros(ticks, RECORD_DTYPE)
     record = np.zeros((), RECORD_DTYPE)
-    for i in range(adaptation_ticks):
+    for i in range(ticks):
         if parameter_at is not None and i == parameter_at[0]:
             law.set_parameter(parameter_at[1], parameter_at[2])
         if not prepared:

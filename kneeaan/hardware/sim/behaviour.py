@@ -33,12 +33,11 @@ shaped smoothly (``tanh`` of the velocity driving it); the effort fluctuates slo
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 
 from kneeaan.hardware.sim.fluctuation import SlowFluctuation
-from kneeaan.hardware.sim.scalar import at_least, clamp
+from kneeaan.hardware.sim.scalar import PairDelay, at_least, clamp
 from kneeaan.hardware.sim.subjects import BehaviourParams
 
 #: For each condition: (kind, direction) with direction +1 = extension, −1 = flexion.
@@ -49,21 +48,6 @@ _CONDITION_EFFORT = {
     "FA": ("assist", -1),
     "FR": ("resist", -1),
 }
-
-
-class _DelayLine:
-    """Fixed delay of a pair of values in whole ticks."""
-
-    def __init__(self, delay_ticks: int, initial: tuple[float, float]) -> None:
-        # The pairs of the last delay_ticks + 1 pushes, oldest first.
-        pair = (float(initial[0]), float(initial[1]))
-        self._pairs = deque([pair] * (delay_ticks + 1), maxlen=delay_ticks + 1)
-
-    def push(self, a: float, b: float) -> None:
-        self._pairs.append((a, b))
-
-    def delayed(self) -> tuple[float, float]:
-        return self._pairs[0]
 
 
 #: Time constant with which the person's estimate of the reference's acceleration follows the
@@ -104,8 +88,8 @@ class Behaviour:
     ) -> None:
         self.params = params
         self._dt = dt_s
-        self._seen = _DelayLine(int(round(params.reaction_time_s / dt_s)), (math.nan, math.nan))
-        self._felt = _DelayLine(int(round(params.proprioceptive_delay_s / dt_s)), initial_state)
+        self._seen = PairDelay(int(round(params.reaction_time_s / dt_s)), (math.nan, math.nan))
+        self._felt = PairDelay(int(round(params.proprioceptive_delay_s / dt_s)), initial_state)
         self._variability = SlowFluctuation(params.variability_time_constant_s, dt_s, rng)
         peak = max(params.assist_peak_torque_nm, params.resist_peak_torque_nm)
         self._max_step_nm = peak / params.rise_time_s * dt_s

@@ -14,11 +14,10 @@ over the subject's working range gives the subject's HTE gains ``a1``, ``a2``.
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 
-from kneeaan.hardware.sim.scalar import at_least, clamp
+from kneeaan.hardware.sim.scalar import PairDelay, at_least, clamp
 from kneeaan.hardware.sim.subjects import MuscleParams, VirtualSubject
 
 
@@ -112,20 +111,18 @@ class MuscleModel:
         ext_rest = params.rest_activation
         flex_rest_fraction = self._max[0] * torque_fraction(ext_rest, shape)
         flex_rest = float(activation_for_fraction(flex_rest_fraction / self._max[1], shape))
-        self.rest_drive = np.array([ext_rest, flex_rest])
         self._rest_drive = (float(ext_rest), flex_rest)
-        self._rest_fraction = tuple(torque_fraction(self.rest_drive, shape).tolist())
+        self._rest_fraction = tuple(torque_fraction(np.array(self._rest_drive), shape).tolist())
         #: Activations (extensor, flexor) now, in [0, 1].
         self.activation: tuple[float, float] = self._rest_drive
-        delay_ticks = int(round(params.electromechanical_delay_s / dt_s))
-        # The activations of the last delay_ticks + 1 steps, oldest first.
-        self._delay_line = deque([self.activation] * (delay_ticks + 1), maxlen=delay_ticks + 1)
+        self._delay_line = PairDelay(int(round(params.electromechanical_delay_s / dt_s)),
+                                     self.activation)
         self.tau_h = 0.0
 
     @property
     def delayed_activation(self) -> tuple[float, float]:
         """Activation ``electromechanical_delay_s`` ago: what makes the torque now."""
-        return self._delay_line[0]
+        return self._delay_line.delayed()
 
     def torque(self, theta_dot: float) -> float:
         """Net muscle torque at the knee, N·m (positive = extension), at joint velocity
@@ -184,5 +181,5 @@ class MuscleModel:
         ext, flex = self.activation
         ext_drive, flex_drive = drive
         self.activation = (self._toward(ext, ext_drive), self._toward(flex, flex_drive))
-        self._delay_line.append(self.activation)
+        self._delay_line.push(*self.activation)
         self.tau_h = self.torque(theta_dot)
