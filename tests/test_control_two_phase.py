@@ -177,3 +177,62 @@ def test_a_skipped_deadline_advances_the_reference_by_the_time_that_passed():
     after = records[1201:]
     shape = np.array([reference.theta(t) for t in after["t"] - records["t"][0]])
     np.testing.assert_allclose(after["theta_ref"], shape, rtol=0, atol=1e-9)
+
+
+def _drive_counting(law: ControlLaw, condition: str, *, whole_steps: bool, skip_at=(),
+                    parameter_at=None, faults=(), ticks: int = TICKS):
+    """Two-phase ticks as ``_drive_skipping`` (with ``law`` faults), and how many ticks
+    ran the MPC's feedback phase only. ``whole_steps``: the solver's preparation is
+    switched off, so that every tick runs the whole step."""
+    solver = law._solver
+    if whole_steps:
+        solver.prepare = lambda: None
+    backend = SimBackend(SIM, SUBJECT, condition, seed=4)
+    for kind, at_s, dur in faults:
+        backend.schedule_fault(kind, at_s, dur)
+    backend.open()
+    period = 1.0 / law.cfg.rate_hz
+    records = np.zeros(ticks, RECORD_DTYPE)
+    record = np.zeros((), RECORD_DTYPE)
+    feedback_only = 0
+    for i in range(ticks):
+        if parameter_at is not None and i == parameter_at[0]:
+            law.set_parameter(parameter_at[1], parameter_at[2])
+        tau_e = law.control(backend.actuator.read(), record)
+        feedback_only += solver._unfinished is not None
+        backend.actuator.command_torque(tau_e)
+        law.complete_tick(backend.emg.read())
+        records[i] = record
+        for _ in range(3 if i in skip_at else 1):
+            backend.advance(period)
+    backend.close()
+    return records, feedback_only
+
+
+def test_the_mpc_step_prepared_after_the_command_is_the_whole_step_bit_for_bit():
+    """The MPC step's preparation (linearisation, Riccati factors, the warm start's working
+    set) runs after the command on the prepared horizon; the tick runs only the feedback
+    from the reading. Records equal, bit for bit, those of a law whose every tick runs the
+    whole step: through halts and a pS change (ER), skipped deadlines (EA), a joint-sensor
+    fault (NaN) and an injected solver failure (the fallback plan, the warm start after
+    it)."""
+    scenarios = [
+        ("ER", truth_config(adaptation=True, r_th=0.3, p_s=0.2),
+         {"parameter_at": (1000, "p_s", 1.0)}),
+        ("EA", truth_config(faults=("solver-failure@1.2+0.02",)),
+         {"skip_at": (700, 1100), "faults": [("encoder-nan", 2.8, 0.01)]}),
+    ]
+    for condition, cfg, change in scenarios:
+        (split, n_split), (whole, n_whole) = (
+            _drive_counting(ControlLaw.from_config(cfg), condition, whole_steps=w, **change)
+            for w in (False, True))
+        assert n_whole == 0
+        assert n_split > 0.9 * TICKS, (condition, n_split)  # the prepared path is the rule
+        for name in RECORD_DTYPE.names:
+            if name != "solve_time":  # wall-clock
+                assert split[name].tobytes() == whole[name].tobytes(), (condition, name)
+        if condition == "ER":
+            assert ((split["flags"] & int(Flag.HALTED)) != 0).any()
+        else:
+            assert ((split["flags"] & int(Flag.MPC_FALLBACK)) != 0).any()
+            assert ((split["flags"] & int(Flag.ENCODER_FAULT)) != 0).any()

@@ -109,15 +109,26 @@ class CompiledFunction:
         """Evaluate; returns the generated function's status (0 = success)."""
         return self._fn(arg, res, self._iw, self._w, self._mem)
 
-    def bind(self, inputs: Sequence[np.ndarray], outputs: Sequence[np.ndarray]
-             ) -> Callable[[], int]:
+    def bind(self, inputs: Sequence[np.ndarray], outputs: Sequence[np.ndarray], *,
+             entry: str | None = None) -> Callable[[], int]:
         """A zero-argument callable evaluating on these buffers (→ status, 0 = success).
 
         All arguments are converted once, here: a call is the bare foreign call. The
         caller keeps the buffers alive for as long as it uses the callable.
+
+        ``entry`` names another entry point of the same function, ``<name>_<entry>``,
+        with the same signature, called on this function's memory slot and work vectors
+        (the condensed MPC step's ``prepare``, ``feedback`` and ``finish``).
         """
         arg = self.pointer_array(inputs, outputs=False)
         res = self.pointer_array(outputs, outputs=True)
-        bound = functools.partial(self._raw, arg, res, self._iw, self._w, self._mem)
+        raw = self._raw
+        if entry is not None:
+            try:
+                raw = self._lib[f"{self.name}_{entry}"]
+            except AttributeError as exc:
+                raise SolverError(f"{self.name}: no entry point {entry!r}") from exc
+            raw.restype = ctypes.c_int
+        bound = functools.partial(raw, arg, res, self._iw, self._w, self._mem)
         bound.keepalive = (arg, res, inputs, outputs)  # the pointers' targets
         return bound

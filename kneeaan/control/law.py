@@ -598,14 +598,16 @@ class ControlLaw:
         tau_h_hat = self._tau_h_hat_now
 
         # 2.–3. reference and FLA over the horizon: prepared after the previous command for
-        # one control period later (complete_tick); recomputed here only when this reading
-        # is not one period after the last (the first tick, a skipped deadline) or a new
-        # reference or parameter came in between
+        # one control period later (complete_tick), with the MPC step's preparation on it;
+        # recomputed here only when this reading is not one period after the last (the
+        # first tick, a skipped deadline) or a new reference or parameter came in between
         href = self._href
-        prepared = self._prepared_dt
+        prepared_dt = self._prepared_dt
         self._prepared_dt = None
-        if prepared is None or abs(dt - prepared) > self._dt_tolerance_s:
-            if prepared is not None:
+        prepared = (prepared_dt is not None
+                    and abs(dt - prepared_dt) <= self._dt_tolerance_s)
+        if not prepared:
+            if prepared_dt is not None:
                 self._undo_horizon()
             self._advance_horizon(dt)
         was_halted, mu_s_before = self._horizon_before[1], self._horizon_before[3]
@@ -630,7 +632,7 @@ class ControlLaw:
             solver = self._solver
             # the first move only: the plan and cost are packaged after the command
             tau_mpc = solver.solve(theta, theta_dot, href.theta_ref, self._tau_h_h,
-                                   self._mode_weight_h)
+                                   self._mode_weight_h, prepared=prepared)
             solve_time = solver.last_solve_time_s
             ok = math.isfinite(tau_mpc)  # NaN unless the step succeeded
             detail = ""  # the event text, built only when the step is not used
@@ -697,6 +699,8 @@ class ControlLaw:
             return
         self._pending_record = None
         out, views, row, flags, t, mpc_used = pending
+        if self._solver is not None:
+            self._solver.complete()  # the step's outputs, before the horizon below changes
         if mpc_used:
             result = self._solver.result()
             row[_COST_INDEX] = result.cost
@@ -723,9 +727,12 @@ class ControlLaw:
                         f"{n_raw} EMG samples in one tick; the record keeps the newest "
                         f"{MAX_EMG_PER_TICK} (the envelope used all)")
         self._prepare_intent(t, emg)
-        # the next tick's reference and m, off its critical path (one period ahead)
+        # the next tick's reference and m, off its critical path (one period ahead), and
+        # the MPC step's preparation on them: the next control runs its feedback only
         self._advance_horizon(self._period_s)
         self._prepared_dt = self._period_s
+        if self._uses_mpc and self._solver is not None:
+            self._solver.prepare()
 
     def _prepare_intent(self, t: float, emg: EmgChunk) -> None:
         """Signal checks, envelope and HTE horizon from ``emg`` (read at tick time ``t``)

@@ -48,9 +48,12 @@ import numpy as np
 
 from kneeaan.compiled.codegen import CSource
 from kneeaan.errors import SolverError
-from kneeaan.mpc.ocp import G_STAGE, STAGE, Ocp
+from kneeaan.mpc.ocp import CONSTANTS, G_STAGE, STAGE, Ocp, param_layout
 from kneeaan.mpc.settings import casadi_daqp_files
 from kneeaan.mpc.sqp import (
+    INFO_DUAL_RATIO,
+    INFO_PROBE,
+    INFO_QP_VIOLATION,
     OUTPUT_NAMES,
     hard_linearisation,
     hard_outputs,
@@ -160,6 +163,8 @@ def build_condensed_hard_step(ocp: Ocp, settings, name: str, *,
     colind, rows = hess.colind(), hess.row()
     rinv_rows = [a * n - a * (a - 1) // 2 for a in range(n)]  # DAQP's packed Rinv rows
     lower_rows = [G_STAGE * (j - 1) + 2 + 2 * i for j in range(1, n + 1) for i in (0, 1)]
+    constant = param_layout(n).constants.start + np.array([CONSTANTS.index(c) for c in (
+        "slack_penalty", "tau_min", "tau_max")])
     prelude = "\n".join([
         f"#define KN_FN {name}",
         f"#define KN_LIN {name}_lin",
@@ -167,6 +172,16 @@ def build_condensed_hard_step(ocp: Ocp, settings, name: str, *,
         f"#define KN_N {n}",
         f"#define KN_NR {n_red}",
         f"#define KN_NNZ_H {max(hess.nnz(), 1)}",
+        f"#define KN_NW {ocp.structure.n_w}",
+        # what kn_feedback reads and writes: θ_0 and u_0 in w, constants in p, info
+        "#define KN_W_X0 0",
+        "#define KN_W_U0 2",
+        f"#define KN_P_RHO {constant[0]}",
+        f"#define KN_P_TAU_MIN {constant[1]}",
+        f"#define KN_P_TAU_MAX {constant[2]}",
+        f"#define KN_INFO_PROBE {INFO_PROBE}",
+        f"#define KN_INFO_QP_VIOLATION {INFO_QP_VIOLATION}",
+        f"#define KN_INFO_DUAL_RATIO {INFO_DUAL_RATIO}",
         # DAQP counts the iteration that finds the working set optimal: max_iter changes
         f"#define KN_ITER_LIMIT {int(max_iter) + 1}",
         f"#define KN_PRIMAL_TOL {DAQP_PRIMAL_TOL!r}",

@@ -17,8 +17,17 @@
  * input, i.e. from the previous solution's active set) on the input bounds and the state
  * rows active in that warm start, again with the rows its solution violates added until
  * none is; then the step by the forward recursion and the multipliers of the continuity
- * rows by the backward recursion of the stationarity in the states. The prelude written
- * by kneeaan.mpc.condensed defines the KN_* sizes, names and index tables.
+ * rows by the backward recursion of the stationarity in the states.
+ *
+ * The step is three phases (real-time iteration's preparation and feedback): kn_prepare,
+ * everything that does not depend on the measured state p[0], p[1] (the linearisation at
+ * the shifted plan, the Riccati factors and Rinv, the warm start's working set and its
+ * state rows); kn_feedback, from the measured state to the first move (the affine part,
+ * the condensed gradient, the bounds' d, DAQP); kn_finish, the multipliers and the
+ * generated outputs. KN_FN runs the three in a row; KN_FN_prepare, _feedback and _complete
+ * run them one at a time, so that a control loop runs only the feedback between a reading
+ * and its command. The prelude written by kneeaan.mpc.condensed defines the KN_* sizes,
+ * names, index tables and the positions of the values kn_feedback reads and writes.
  */
 #include <stdlib.h>
 #include <string.h>
@@ -47,6 +56,11 @@ typedef struct {
      * feedback K_k, closed loop A_k + B_k K_k (column-major), 1/d_k with
      * d_k² = R_k + B_kᵀ P_{k+1} B_k, and B_k / d_k */
     casadi_real m[KN_NR], y[KN_NR], K[2 * KN_N], Acl[4 * KN_N], inv_d[KN_N], Bd[2 * KN_N];
+    /* Rinv's rows before DAQP's normalisation (packed as its Rinv), for v = Rinvᵀ f */
+    casadi_real rinv_raw[KN_N * (KN_N + 1) / 2];
+    /* kn_prepare's outcome (0: prepared) and the sum of kn_finish's inputs it made */
+    int prepared_rc;
+    casadi_real prepared_probe;
     /* the QP for DAQP, inputs in reverse order (DAQP variable i is u_{N-1-i}): the input
      * bounds, then the state rows in `rows` (in that order), the first n_ldp of them
      * already in DAQP's LDP */
@@ -125,15 +139,15 @@ static int kn_sense(casadi_real lam) {
  * z_k = v_k / d_k + K_k x_k. With the inputs in reverse order W becomes upper triangular:
  * DAQP's R (H = Rᵀ R), and W⁻¹ its Rinv. Row REV(k) of Rinv is row k of W⁻¹,
  * K_k Φcl(k, i+1) B_i / d_i for i < k (Φcl: the closed loop's transition), by the
- * adjoint recursion. Written here with what DAQP's update_ldp would compute from it
- * (update_v, normalize_Rinv and update_d on the bounds, in two passes over Rinv):
- * O(N²), where DAQP's own Cholesky and inverse of H_c are O(N³). 0 on success, 1 if
- * some d_k² is not positive (H_c not positive definite). */
+ * adjoint recursion; kept as it is (rinv_raw, for kn_bounds_d's v) and normalised as
+ * DAQP's normalize_Rinv would (its scaling: the rows' inverse norms). O(N²), where
+ * DAQP's own Cholesky and inverse of H_c are O(N³). Nothing here depends on the measured
+ * state. 0 on success, 1 if some d_k² is not positive (H_c not positive definite). */
 static int kn_factor(kn_slot* s) {
     const int n = KN_N;
     DAQPWorkspace* work = &s->work;
-    c_float *rinv = work->Rinv, *v = work->v, *scaling = work->scaling;
-    casadi_real p00, p01, p11, pb0, pb1, re, g0, g1, k0, k1, l0, l1, t0, e, fa, sum;
+    c_float *rinv = work->Rinv, *scaling = work->scaling;
+    casadi_real p00, p01, p11, pb0, pb1, re, g0, g1, k0, k1, l0, l1, t0, e, sum;
     casadi_real pa00, pa01, pa10, pa11;
     int k, i, a, j;
     p00 = KN_HV(9 * n); p01 = KN_HV(9 * n + 1); p11 = KN_HV(9 * n + 4);
@@ -162,48 +176,59 @@ static int kn_factor(kn_slot* s) {
         p01 = KN_HV(t + 1) + ab[0] * pa01 + ab[1] * pa11 - g0 * g1 / re;
         p11 = KN_HV(t + 4) + ab[2] * pa01 + ab[3] * pa11 - g1 * g1 / re;
     }
-    /* pass 1: the rows of Rinv, v = Rinvᵀ f and the rows' norms (DAQP's scaling) */
-    for (a = 0; a < n; ++a) v[a] = 0.0;
     for (a = 0; a < n; ++a) {
+        casadi_real* raw = s->rinv_raw + KN_RINV_ROW[a];
         c_float* row = rinv + KN_RINV_ROW[a];
         k = KN_REV(a);
-        fa = s->f[a];
         e = s->inv_d[k];
-        row[0] = e;
-        v[a] += fa * e;
+        raw[0] = e;
         sum = e * e;
         l0 = s->K[2 * k]; l1 = s->K[2 * k + 1];
         for (i = k - 1, j = 1; i >= 0; --i, ++j) {
             const casadi_real *bd = s->Bd + 2 * i, *acl = s->Acl + 4 * i;
             e = l0 * bd[0] + l1 * bd[1];
-            row[j] = e;
-            v[a + j] += fa * e;
+            raw[j] = e;
             sum += e * e;
             t0 = l0 * acl[0] + l1 * acl[1];
             l1 = l0 * acl[2] + l1 * acl[3];
             l0 = t0;
         }
         scaling[a] = 1.0 / sqrt(sum);
-    }
-    /* pass 2: the rows normalised, the bounds' d = b·scaling + Rinv v */
-    for (a = 0; a < n; ++a) {
-        c_float* row = rinv + KN_RINV_ROW[a];
-        const c_float sc = scaling[a];
-        for (j = 0, sum = 0.0; j < n - a; ++j) {
-            row[j] *= sc;
-            sum += row[j] * v[a + j];
-        }
-        work->dupper[a] = s->bupper[a] * sc + sum;
-        work->dlower[a] = s->blower[a] * sc + sum;
+        for (j = 0; j < n - a; ++j) row[j] = raw[j] * scaling[a];
     }
     return 0;
 }
 
+/* What DAQP's update_v and update_d would compute on the input bounds from the gradient
+ * f (which depends on the measured state): v = Rinvᵀ f with Rinv as factored, then
+ * d = b·scaling + Rinv v with the normalised rows. O(N²). */
+static void kn_bounds_d(kn_slot* s) {
+    const int n = KN_N;
+    DAQPWorkspace* work = &s->work;
+    c_float* v = work->v;
+    casadi_real fa, sum;
+    int a, j;
+    for (a = 0; a < n; ++a) v[a] = 0.0;
+    for (a = 0; a < n; ++a) {
+        const casadi_real* raw = s->rinv_raw + KN_RINV_ROW[a];
+        fa = s->f[a];
+        for (j = 0; j < n - a; ++j) v[a + j] += fa * raw[j];
+    }
+    for (a = 0; a < n; ++a) {
+        const c_float* row = work->Rinv + KN_RINV_ROW[a];
+        const c_float sc = work->scaling[a];
+        for (j = 0, sum = 0.0; j < n - a; ++j) sum += row[j] * v[a + j];
+        work->dupper[a] = s->bupper[a] * sc + sum;
+        work->dlower[a] = s->blower[a] * sc + sum;
+    }
+}
+
 /* State row r of the QP (q = rows[r]: x_j, j = q/2 + 1, component c = q%2) into DAQP's
- * LDP: its row of M = A Rinv, the state's response to the whitened inputs,
- * e_cᵀ Φcl(j, i+1) B_i / d_i for i < j, by the adjoint recursion; normalised (DAQP's
- * normalize_M, a zero row ignored) and its d = b·scaling + M v. */
-static void kn_row_ldp(kn_slot* s, int r) {
+ * LDP, the part that does not depend on the measured state: its row of M = A Rinv, the
+ * state's response to the whitened inputs, e_cᵀ Φcl(j, i+1) B_i / d_i for i < j, by the
+ * adjoint recursion; normalised (DAQP's normalize_M; a zero row is flagged, and ignored
+ * by kn_daqp). */
+static void kn_row_m(kn_slot* s, int r) {
     const int n = KN_N, q = s->rows[r], jx = q / 2 + 1, ic = n + r;
     DAQPWorkspace* work = &s->work;
     c_float* row = work->M + r * n;
@@ -220,48 +245,62 @@ static void kn_row_ldp(kn_slot* s, int r) {
         l0 = t0;
     }
     s->zero_row[r] = sum < s->settings.zero_tol;
-    if (s->zero_row[r]) {
-        work->sense[ic] = IMMUTABLE;
-        return;
-    }
+    if (s->zero_row[r]) return;
     sc = 1.0 / sqrt(sum);
     work->scaling[ic] = sc;
-    for (i = 0, sum = 0.0; i < n; ++i) {
-        row[i] *= sc;
-        sum += row[i] * work->v[i];
-    }
+    for (i = 0; i < n; ++i) row[i] *= sc;
+}
+
+/* State row r's d = b·scaling + M v (after kn_bounds_d: v). */
+static void kn_row_d(kn_slot* s, int r) {
+    const int n = KN_N, ic = n + r;
+    DAQPWorkspace* work = &s->work;
+    const c_float* row = work->M + r * n;
+    const c_float sc = work->scaling[ic];
+    casadi_real sum = 0.0;
+    int i;
+    for (i = 0; i < n; ++i) sum += row[i] * work->v[i];
     work->dupper[ic] = s->bupper[ic] * sc + sum;
     work->dlower[ic] = s->blower[ic] * sc + sum;
 }
 
-/* Put state row q into the QP as its last row (its LDP row follows in kn_daqp). */
+/* Put state row q into the QP as its last row with this working-set sense (its bounds by
+ * kn_row_bounds, its LDP row in kn_daqp). */
 static void kn_add_row(kn_slot* s, int q, int sense) {
-    const int n = KN_N, i = s->n_rows++;
-    s->blower[n + i] = s->row_lower[q];
-    s->bupper[n + i] = s->row_upper[q];
-    s->sense[n + i] = sense;
+    const int i = s->n_rows++;
+    s->sense[KN_N + i] = sense;
     s->rows[i] = q;
     s->in_qp[q] = 1;
 }
 
-/* Solve the QP of slot s with the rows added so far, from the working set in s->sense;
- * `factor`: the linearisation changed (else only rows were added). The LDP is written
- * here as DAQP's update_ldp would (sense, Rinv, M, v, d, the check of the bounds), from
- * the Riccati factors instead of a Cholesky factorisation. 0 on success. */
-static int kn_daqp(kn_slot* s, int factor) {
+/* The bounds of the QP's state row i, from row_lower/row_upper. */
+static void kn_row_bounds(kn_slot* s, int i) {
+    s->blower[KN_N + i] = s->row_lower[s->rows[i]];
+    s->bupper[KN_N + i] = s->row_upper[s->rows[i]];
+}
+
+/* Solve the QP of slot s with the rows added so far, from the working set in s->sense.
+ * `fresh`: the gradient and bounds are new (the first solve of a step: v and every d are
+ * computed); else rows were only added (their LDP rows are written). The LDP is written
+ * as DAQP's update_ldp would (sense, Rinv, M, v, d, the check of the bounds), from the
+ * Riccati factors (kn_factor) instead of a Cholesky factorisation. 0 on success. */
+static int kn_daqp(kn_slot* s, int fresh) {
     DAQPResult result;
     DAQPWorkspace* work = &s->work;
     int i;
     c_float diff;
     s->qp.m = work->m = KN_N + s->n_rows;
     for (i = 0; i < s->qp.m; ++i) work->sense[i] = s->sense[i];
-    for (i = 0; i < s->n_ldp && !factor; ++i)  /* rows ignored before stay ignored */
-        if (s->zero_row[i]) work->sense[KN_N + i] = IMMUTABLE;
-    if (factor) {
-        if (kn_factor(s)) return 1;
-        s->n_ldp = 0;
+    if (fresh) kn_bounds_d(s);
+    for (i = 0; i < s->n_ldp; ++i) {  /* rows whose M row is written */
+        if (s->zero_row[i]) work->sense[KN_N + i] = IMMUTABLE;  /* ignored */
+        else if (fresh) kn_row_d(s, i);
     }
-    for (; s->n_ldp < s->n_rows; ++s->n_ldp) kn_row_ldp(s, s->n_ldp);
+    for (; s->n_ldp < s->n_rows; ++s->n_ldp) {  /* rows new to the QP */
+        kn_row_m(s, s->n_ldp);
+        if (s->zero_row[s->n_ldp]) work->sense[KN_N + s->n_ldp] = IMMUTABLE;
+        else kn_row_d(s, s->n_ldp);
+    }
     for (i = 0; i < s->qp.m; ++i) {  /* update_ldp's check of the bounds */
         if (work->sense[i] & IMMUTABLE) continue;
         diff = s->bupper[i] - s->blower[i];
@@ -309,26 +348,70 @@ static int kn_add_violated(kn_slot* s) {
         r = KN_X(q / 2 + 1) + q % 2;
         if (s->step[r] > s->ub[r] + KN_PRIMAL_TOL || s->step[r] < s->lb[r] - KN_PRIMAL_TOL) {
             kn_add_row(s, q, 0);
+            kn_row_bounds(s, s->n_rows - 1);
             added = 1;
         }
     }
     return added;
 }
 
-static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
+/* Preparation, the part of a step that does not depend on the measured state
+ * (p[0], p[1]): the linearisation at w, the Riccati factors and Rinv, the input bounds,
+ * the working set of the warm start and the M rows of the state rows it has active.
+ * Its outcome (a failed factorisation) is the next kn_feedback's. */
+static void kn_prepare(kn_slot* s, const casadi_real** arg) {
     const int n = KN_N, nr = KN_NR;
     const casadi_real *w_in = arg[0], *lam_w_in = arg[1], *lam_g_in = arg[2], *p_in = arg[3];
-    casadi_real *m = s->m, *y = s->y;
-    int i, k, q, r, col;
-    casadi_real v, a0, a1, t0;
+    casadi_real probe = 0.0;
+    int i, k, q;
 
-    /* the linearisation */
+    s->prepared_rc = 1;
+    /* the linearisation (its bounds of the measured state's step: kn_feedback's) */
     s->arg[0] = w_in; s->arg[1] = p_in;
     s->res[0] = s->hnz; s->res[1] = s->grad; s->res[2] = s->ab; s->res[3] = s->c;
     s->res[4] = s->lb; s->res[5] = s->ub;
-    if (KN_LIN(s->arg, s->res, s->iw, s->w, 0)) return 1;
+    if (KN_LIN(s->arg, s->res, s->iw, s->w, 0)) return;
+    if (kn_factor(s)) return;
+    /* the input bounds, and the state rows the warm start has active */
+    for (k = 0; k < n; ++k) {
+        s->blower[KN_REV(k)] = s->lb[KN_U(k)];
+        s->bupper[KN_REV(k)] = s->ub[KN_U(k)];
+        s->sense[KN_REV(k)] = kn_sense(lam_w_in[KN_WS_U[k]]);
+    }
+    s->n_rows = 0;
+    for (q = 0; q < KN_NG; ++q) {
+        s->in_qp[q] = 0;
+        i = kn_sense(lam_g_in[KN_WS_XLO[q]] + lam_g_in[KN_WS_XUP[q]]);
+        if (i) kn_add_row(s, q, i);
+    }
+    for (s->n_ldp = 0; s->n_ldp < s->n_rows; ++s->n_ldp) kn_row_m(s, s->n_ldp);
+    /* every input of kn_finish that is not the QP's solution: finite or not */
+    for (i = 0; i < KN_NNZ_H; ++i) probe += s->hnz[i];
+    for (i = 0; i < nr; ++i) probe += s->grad[i];
+    for (i = 0; i < KN_NW; ++i) probe += w_in[i];
+    for (i = 0; i < 6 * n; ++i) probe += s->ab[i];
+    s->prepared_probe = probe;
+    s->prepared_rc = 0;
+}
 
-    /* m: the step with all inputs zero (the measured state's step is fixed) */
+/* Feedback, from the measured state p[0], p[1] to the first move: the affine part m of
+ * the step and the condensed gradient, the state rows' bounds, DAQP (again with the rows
+ * its solution violates), the QP's residual. What the tick needs of the outputs is
+ * written into res: the first move (w_new[2], projected onto the input box), and info's
+ * QP residual, dual ratio and a probe that is non-finite iff some input of kn_finish
+ * is. 0 on success. */
+static int kn_feedback(kn_slot* s, const casadi_real** arg, casadi_real** res) {
+    const int n = KN_N, nr = KN_NR;
+    const casadi_real *w_in = arg[0], *p_in = arg[3];
+    casadi_real *m = s->m, *y = s->y, *info = res[4];
+    int i, k, q, r, col;
+    casadi_real v, a0, a1, t0, probe, dual;
+
+    if (s->prepared_rc) return 1;
+    /* the measured state's step, fixed: as the linearisation's bounds would give it */
+    s->lb[KN_X(0)] = s->ub[KN_X(0)] = p_in[0] - w_in[KN_W_X0];
+    s->lb[KN_X(0) + 1] = s->ub[KN_X(0) + 1] = p_in[1] - w_in[KN_W_X0 + 1];
+    /* m: the step with all inputs zero */
     m[KN_X(0)] = s->lb[KN_X(0)];
     m[KN_X(0) + 1] = s->lb[KN_X(0) + 1];
     for (k = 0; k < n; ++k) {
@@ -351,23 +434,15 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
         a1 = y[KN_X(k) + 1] + ab[2] * a0 + ab[3] * a1;
         a0 = t0;
     }
-    /* the input bounds, and the state rows the warm start has active */
-    for (k = 0; k < n; ++k) {
-        s->blower[KN_REV(k)] = s->lb[KN_U(k)];
-        s->bupper[KN_REV(k)] = s->ub[KN_U(k)];
-        s->sense[KN_REV(k)] = kn_sense(lam_w_in[KN_WS_U[k]]);
-    }
-    s->n_rows = 0;
+    /* the state rows' bounds (all: kn_add_violated may add any row) */
     for (q = 0; q < KN_NG; ++q) {
         r = KN_X(q / 2 + 1) + q % 2;
         v = s->lb[r] - m[r];
         s->row_lower[q] = v < -DAQP_INF ? -DAQP_INF : v;
         v = s->ub[r] - m[r];
         s->row_upper[q] = v > DAQP_INF ? DAQP_INF : v;
-        s->in_qp[q] = 0;
-        i = kn_sense(lam_g_in[KN_WS_XLO[q]] + lam_g_in[KN_WS_XUP[q]]);
-        if (i) kn_add_row(s, q, i);
     }
+    for (i = 0; i < s->n_rows; ++i) kn_row_bounds(s, i);
     /* DAQP on these; while its solution violates a state row, again with those rows
      * added (from the solution's working set). A relaxation's solution that satisfies
      * every row is the QP's solution. Rows only come in: at most 2N + 1 solves, and
@@ -390,6 +465,33 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
         if (v > s->violation) s->violation = v;
     }
     if (s->violation != s->violation) s->violation = INFINITY;  /* NaN */
+
+    /* what the tick needs before kn_finish: kneeaan.mpc.sqp's values, computed alike */
+    probe = s->prepared_probe + s->violation;
+    for (r = 0; r < nr; ++r) probe += s->step[r];
+    for (i = 0; i < s->work.m; ++i) probe += s->lam[i];
+    dual = 0.0;
+    for (i = 0; i < s->n_rows; ++i) {
+        v = fabs(s->lam[n + i]);
+        if (v > dual) dual = v;
+    }
+    info[KN_INFO_PROBE] = probe;
+    info[KN_INFO_QP_VIOLATION] = s->violation;
+    info[KN_INFO_DUAL_RATIO] = dual / p_in[KN_P_RHO];
+    res[0][KN_W_U0] = fmin(fmax(w_in[KN_W_U0] + s->step[KN_U(0)], p_in[KN_P_TAU_MIN]),
+                           p_in[KN_P_TAU_MAX]);
+    return 0;
+}
+
+/* The outputs of the step (kneeaan.mpc.sqp's hard_outputs) from kn_feedback's solution:
+ * the bound multipliers, those of the continuity rows by the backward recursion of the
+ * stationarity in the states, then the generated KN_FIN (projection, soft layout, shift,
+ * cost, info). 0 on success. */
+static int kn_finish(kn_slot* s, const casadi_real** arg, casadi_real** res) {
+    const int n = KN_N, nr = KN_NR;
+    const casadi_real *w_in = arg[0], *p_in = arg[3];
+    int i, k, q, r, col;
+    casadi_real a0, a1;
 
     /* bound multipliers; the stationarity residual H Δw + ∇f + λ without the rows */
     memset(s->lam_x, 0, sizeof(s->lam_x));
@@ -423,11 +525,50 @@ static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     return KN_FIN(s->arg, s->res, s->iw, s->w, 0) ? 1 : 0;
 }
 
+/* One whole step: exactly the three phases of a prepared one, in a row. */
+static int kn_evaluate(kn_slot* s, const casadi_real** arg, casadi_real** res) {
+    kn_prepare(s, arg);
+    if (kn_feedback(s, arg, res)) return 1;
+    return kn_finish(s, arg, res);
+}
+
+static kn_slot* kn_slot_of(int mem) {
+    if (mem < 0 || mem >= KN_MAX_MEM || !kn_used[mem] || !kn_slots[mem]->ready) return NULL;
+    return kn_slots[mem];
+}
+
 CASADI_SYMBOL_EXPORT int KN_FN(const casadi_real** arg, casadi_real** res, casadi_int* iw,
                                casadi_real* w, int mem) {
+    kn_slot* s = kn_slot_of(mem);
     (void)iw; (void)w;
-    if (mem < 0 || mem >= KN_MAX_MEM || !kn_used[mem] || !kn_slots[mem]->ready) return 1;
-    return kn_evaluate(kn_slots[mem], arg, res);
+    return s ? kn_evaluate(s, arg, res) : 1;
+}
+
+/* The step in three calls on the same memory slot and buffers (kneeaan.mpc.solver: the
+ * preparation after a tick's command, the feedback at the next reading, the finish after
+ * its command). Between _prepare and _feedback only p[0], p[1] may change; _complete is
+ * valid after a _feedback that returned 0. */
+CASADI_SYMBOL_EXPORT int KN_CAT(KN_FN, _prepare)(const casadi_real** arg, casadi_real** res,
+                                                casadi_int* iw, casadi_real* w, int mem) {
+    kn_slot* s = kn_slot_of(mem);
+    (void)res; (void)iw; (void)w;
+    if (!s) return 1;
+    kn_prepare(s, arg);
+    return 0;
+}
+
+CASADI_SYMBOL_EXPORT int KN_CAT(KN_FN, _feedback)(const casadi_real** arg, casadi_real** res,
+                                                 casadi_int* iw, casadi_real* w, int mem) {
+    kn_slot* s = kn_slot_of(mem);
+    (void)iw; (void)w;
+    return s ? kn_feedback(s, arg, res) : 1;
+}
+
+CASADI_SYMBOL_EXPORT int KN_CAT(KN_FN, _complete)(const casadi_real** arg, casadi_real** res,
+                                               casadi_int* iw, casadi_real* w, int mem) {
+    kn_slot* s = kn_slot_of(mem);
+    (void)iw; (void)w;
+    return s ? kn_finish(s, arg, res) : 1;
 }
 
 CASADI_SYMBOL_EXPORT int KN_CAT(KN_FN, _checkout)(void) {

@@ -67,6 +67,8 @@ HARD_COLD, SOFT_COLD = "kneeaan_mpc_hard_cold", "kneeaan_mpc_soft_cold"
 COLD_SOURCE = 2
 #: A plan whose largest slack is at most this uses no slack: the next tick tries the hard QP.
 NO_SLACK = 1e-12
+#: The condensed hard step's entry points, one phase each (``condensed_daqp.c``).
+PHASES = ("prepare", "feedback", "complete")
 
 
 class MpcStatus(StrEnum):
@@ -141,9 +143,10 @@ class _CompiledEngine:
     def __init__(self, functions: dict[str, CompiledFunction]) -> None:
         self._functions = functions
 
-    def prepare(self, name: str, inputs, outputs):
-        """A zero-argument callable evaluating ``name`` on these buffers (→ status)."""
-        return self._functions[name].bind(inputs, outputs)
+    def prepare(self, name: str, inputs, outputs, *, entry: str | None = None):
+        """A zero-argument callable evaluating ``name`` (or its entry point ``entry``)
+        on these buffers (→ status)."""
+        return self._functions[name].bind(inputs, outputs, entry=entry)
 
 
 class _InterpretedEngine:
@@ -245,6 +248,15 @@ class MpcSolver:
             handles.append(tuple(engine.prepare(name, cold_in, self._sets[t]) for t in (0, 1)))
             self._run[name] = handles
         self._hard = self._run[HARD]
+        # the condensed step's phases (compiled daqp), per source set: (prepare, feedback,
+        # complete) on the shifted inputs, as the hot path's _hard[source][True]
+        self._phases = None
+        if engine.backend == "compiled" and settings.hard_qp_solver == "daqp":
+            self._phases = tuple(
+                tuple(engine.prepare(HARD, (src.w_shift, src.lam_w_new, src.lam_g_new,
+                                            self._p), self._sets[1 - j], entry=entry)
+                      for entry in PHASES)
+                for j, src in enumerate(self._sets))
         # per set: its info and primal outputs (the hot path's lookups, bound once)
         self._info = tuple(s.info for s in self._sets)
         self._w_new = tuple(s.w_new for s in self._sets)
@@ -320,6 +332,8 @@ class MpcSolver:
         self._try_hard = True
         self._last: tuple | None = None  # the last solve, for result()
         self._last_result: MpcResult | None = None
+        self._prepared: int | None = None  # the source set prepare() made a step ready for
+        self._unfinished: int | None = None  # the source set of a step awaiting its finish
 
     # ------------------------------------------------------------------ per tick
     def step(self, theta: float, theta_dot: float, theta_ref: np.ndarray,
@@ -350,10 +364,15 @@ class MpcSolver:
         return self.result()
 
     def solve(self, theta: float, theta_dot: float, theta_ref: np.ndarray,
-              tau_h_hat: np.ndarray, mode_weight: np.ndarray, *, shift: bool = True) -> float:
+              tau_h_hat: np.ndarray, mode_weight: np.ndarray, *, shift: bool = True,
+              prepared: bool = False) -> float:
         """The part of :meth:`step` a control tick waits for: solve, return the first move.
 
-        Same parameters as :meth:`step`. :meth:`result` packages this solve (plan, cost,
+        Same parameters as :meth:`step`, and ``prepared``: True when the caller has not
+        changed the horizon (``theta_ref``, ``tau_h_hat``, ``mode_weight``, written in
+        place into :attr:`parameter_buffers`) since its last :meth:`prepare`. The step then
+        runs only its feedback phase, if that preparation was made for this warm start
+        (the condensed QP, compiled). :meth:`result` packages this solve (plan, cost,
         status) afterwards — the control law asks for it after the torque command — and
         stays valid until the next solve. :attr:`last_status` and
         :attr:`last_solve_time_s` are set at once.
@@ -364,24 +383,38 @@ class MpcSolver:
             τe to apply, N·m; NaN when the step failed (``result()`` says why and carries
             the last good plan).
         """
+        if self._unfinished is not None:
+            self.complete()
         p = self._p
         p[0] = theta
         p[1] = theta_dot
         # a caller that fills parameter_buffers in place passes them back: nothing to copy
+        # (a copy changes the horizon: a preparation is then stale)
         if theta_ref is not self._p_theta_ref:
             self._p_theta_ref[:] = theta_ref
+            prepared = False
         if tau_h_hat is not self._p_tau_h:
             self._p_tau_h[:] = tau_h_hat
+            prepared = False
         if mode_weight is not self._p_mode_weight:
             self._p_mode_weight[:] = mode_weight
+            prepared = False
+        ready = self._prepared
+        self._prepared = None
         t0 = perf_counter()
         source = self._current
         if (self._rti and self._try_hard and source is not None
                 and self._ticks_since_good < self._cold_restart_after):
             # the hot path, inlined: the hard QP, kept when it is the exact-penalty QP's;
-            # accepted and finite, it is an OK step (one iteration: converged by definition)
+            # accepted and finite, it is an OK step (one iteration: converged by definition).
+            # Prepared for this warm start: its feedback phase only (complete() finishes it)
             target = 1 - source
-            rc = self._hard[source][shift]()
+            if prepared and ready == source and shift:
+                rc = self._phases[source][1]()
+                unfinished = source
+            else:
+                rc = self._hard[source][shift]()
+                unfinished = None
             info = self._info[target].tolist()  # Python floats: one conversion
             if (rc == 0 and info[INFO_DUAL_RATIO] <= 1.0
                     and info[INFO_QP_VIOLATION] <= self._violation_tol
@@ -391,6 +424,7 @@ class MpcSolver:
                 self._last_result = None
                 self._current = target
                 self._ticks_since_good = 0
+                self._unfinished = unfinished
                 return self._w_new[target].item(2)
             if not (rc == 0 and info[INFO_DUAL_RATIO] <= 1.0
                     and info[INFO_QP_VIOLATION] <= self._violation_tol):
@@ -430,6 +464,42 @@ class MpcSolver:
         self._ticks_since_good += 1
         return math.nan
 
+    def prepare(self) -> None:
+        """The preparation phase of the next step, ahead of its measurement.
+
+        Real-time iteration's split (``condensed_daqp.c``): everything of the next step
+        that does not depend on the measured state — the linearisation at the shifted
+        plan, the condensed Hessian's Riccati factors, the warm start's working set — runs
+        here, after a tick's command, on the horizon already in :attr:`parameter_buffers`;
+        the next :meth:`solve` with ``prepared=True`` then runs only the feedback, from the
+        reading to the first move. Its result is bit for bit the whole step's. A no-op
+        without the compiled condensed QP, or when the next step will not be the hot path's
+        (a cold restart due, the plan using slacks).
+        """
+        if self._unfinished is not None:
+            self.complete()
+        self._prepared = None
+        source = self._current
+        if (self._phases is not None and self._rti and self._try_hard and source is not None
+                and self._ticks_since_good < self._cold_restart_after):
+            self._phases[source][0]()  # a failed factorisation is the feedback's to report
+            self._prepared = source
+
+    def complete(self) -> None:
+        """Finish a step that :meth:`solve` ran as its feedback only: the plan's outputs
+        (multipliers, projection, shift, cost). After the torque command; :meth:`result`,
+        :meth:`prepare` and the next :meth:`solve` call it first. A no-op otherwise."""
+        source = self._unfinished
+        if source is None:
+            return
+        self._unfinished = None
+        # cannot fail once its feedback has (the same slot; the generated outputs have
+        # no failure), and every input it reads was checked finite by the feedback's probe
+        self._phases[source][2]()
+        status, iterations, solve_time, _ = self._last
+        self._last = self._good_pending = (status, iterations, solve_time,
+                                           self._info[1 - source].tolist())
+
     def _last_solve(self) -> tuple:
         if self._last is None:
             raise SolverError("no MPC step has been solved yet")
@@ -453,6 +523,8 @@ class MpcSolver:
         SolverError
             Before the first solve.
         """
+        if self._unfinished is not None:
+            self.complete()
         result = self._last_result
         if result is not None:
             return result
@@ -567,5 +639,7 @@ class MpcSolver:
         """Change the model parameters (runtime constants; no rebuild, warm start kept)."""
         if not isinstance(params, KneeParams):
             raise SolverError(f"set_params expects KneeParams, got {type(params).__name__}")
+        self.complete()  # the last step's outputs with the constants it was solved with
+        self._prepared = None
         self.params = params
         self._p[self._layout.constants] = constants_vector(self.settings, params)
