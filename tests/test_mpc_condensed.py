@@ -256,3 +256,51 @@ def test_auto_takes_the_sparse_qp_when_casadi_ships_no_daqp(monkeypatch):
     monkeypatch.setattr(mpc_settings, "casadi_daqp_files", lambda: None)
     assert MpcSettings(intervals=20).hard_qp_solver == "qrqp"
     assert MpcSettings(intervals=20, qp_solver="daqp").hard_qp_solver == "daqp"
+
+
+def test_a_prepared_step_is_the_whole_step_bit_for_bit(mpc_solver):
+    """Real-time iteration's split (``MpcSolver.prepare`` before the measurement, the
+    feedback in ``solve``, ``complete`` after) gives the whole step's first move, plan,
+    cost and status bit for bit, warm-started along random instances (active torque and
+    state bounds, τh to ±20 N·m, the measured state jumping). A horizon passed as copies,
+    or constants changed after the preparation, make ``solve`` run the whole step."""
+    settings = MpcSettings(intervals=N, qp_solver="daqp")
+    whole, split = mpc_solver(settings, S1), mpc_solver(settings, S1)
+    rng = np.random.default_rng(11)
+    fed_back = 0
+    for i in range(120):
+        theta, theta_dot, theta_ref, tau_h, m = random_instance(rng, settings)
+        for solver in (whole, split):
+            for buffer, value in zip(solver.parameter_buffers, (theta_ref, tau_h, m),
+                                     strict=True):
+                buffer[:] = value
+        split.prepare()
+        copies = i % 10 == 9  # the horizon as arrays of the caller's: not the buffers
+        horizon = (theta_ref, tau_h, m) if copies else split.parameter_buffers
+        tau_whole = whole.solve(theta, theta_dot, *whole.parameter_buffers)
+        tau_split = split.solve(theta, theta_dot, *horizon, prepared=True)
+        fed_back += split._unfinished is not None
+        if copies:
+            assert split._unfinished is None
+        a, b = whole.result(), split.result()
+        assert a.status == b.status
+        np.testing.assert_array_equal([tau_whole, a.cost, a.qp_violation],
+                                      [tau_split, b.cost, b.qp_violation])
+        for name in ("u_plan", "predicted_theta", "predicted_theta_dot"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert fed_back >= 70, fed_back  # the others: the copies, the plan using slacks
+    split.prepare()
+    split.set_params(S1)  # the constants may have changed: the preparation is stale
+    split.solve(theta, theta_dot, *split.parameter_buffers, prepared=True)
+    assert split._unfinished is None
+
+
+def test_prepare_is_a_no_op_for_the_sparse_qp(mpc_solver):
+    solver = mpc_solver(MpcSettings(intervals=N, qp_solver="qrqp"), S1)
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        inst = random_instance(rng, solver.settings)
+        solver.prepare()
+        assert solver._prepared is None
+        solver.solve(*inst, prepared=True)  # the whole step (qrqp may fail on one: no matter)
+        assert solver._unfinished is None and solver.last_solve_time_s > 0
