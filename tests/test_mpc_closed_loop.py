@@ -1,6 +1,7 @@
 """Closed loop on the simulator: 24 s, m = 1, relaxed paper-S1 (issue 4)."""
 
 import numpy as np
+from console import run_kneeaan
 
 from kneeaan.hardware.sim import PAPER_EXO, SimBackend, SimulatorSettings, load_virtual_subject
 from kneeaan.mpc import MpcSettings
@@ -52,3 +53,27 @@ def test_benchmark_loop_rti_is_near_optimal(mpc_cache_dir):
     assert run.rms_error_rad <= 5e-3
     assert np.max(run.suboptimality) <= 1e-4, run.suboptimality
     assert np.min(run.suboptimality) >= -1e-6
+
+
+def test_benchmark_in_phases_is_the_same_loop_with_the_feedback_timed_apart(mpc_cache_dir):
+    """``phases=True`` runs each tick as the control law does (prepare, feedback,
+    outputs): the same closed loop bit for bit, the feedback timed inside the step."""
+    settings = MpcSettings(qp_solver="daqp")
+    whole, split = (run_closed_loop(settings, ticks=600, compare_every=300,
+                                    cache_dir=mpc_cache_dir, phases=phases)
+                    for phases in (False, True))
+    assert whole.feedback_us.size == 0 and split.feedback_us.size == 600
+    assert split.rms_error_rad == whole.rms_error_rad and split.failures == 0
+    np.testing.assert_array_equal(split.suboptimality, whole.suboptimality)
+    assert np.all(split.feedback_us < split.solve_us)
+    summary = split.summary()
+    assert summary["feedback_us"]["median"] < summary["solve_us"]["median"]
+
+
+def test_bench_mpc_prints_the_feedback_columns_with_phases(tmp_path, mpc_cache_dir):
+    result = run_kneeaan(tmp_path, "bench", "mpc", "--intervals", "20", "--ticks", "200",
+                         "--compare-every", "100", "--solvers", "daqp", "--phases",
+                         env={"KNEEAAN_CACHE_DIR": str(mpc_cache_dir), "COLUMNS": "200"},
+                         timeout=600)
+    assert result.code == 0, result.stderr
+    assert "feedback median" in result.stdout and "feedback p99" in result.stdout

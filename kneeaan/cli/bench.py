@@ -53,6 +53,10 @@ def bench_mpc(
                                 "the other in this run; the first is the ratios' baseline."),
     compare_every: int = typer.Option(500, "--compare-every",
                                       help="Re-solve with IPOPT every this many ticks."),
+    phases: bool = typer.Option(False, "--phases",
+                                help="Run each tick as the control law does (prepare "
+                                "after the command, feedback, outputs) and time the "
+                                "feedback, the tick's latency, apart."),
 ) -> None:
     """Warm-started closed-loop MPC solve times, tracking error, sub-optimality vs IPOPT."""
     from kneeaan.mpc import MpcSettings
@@ -84,7 +88,8 @@ def bench_mpc(
             run = run_closed_loop(
                 MpcSettings(intervals=n, qp_solver=name), ticks=ticks,
                 compare_every=compare_every, on_phase=on_phase, on_compile=on_compile,
-                progress=lambda done, t=task: progress.update(t, completed=done))
+                progress=lambda done, t=task: progress.update(t, completed=done),
+                phases=phases)
             progress.update(task, completed=ticks, visible=False)
             progress.advance(overall)
             results.append(run.summary())
@@ -99,16 +104,23 @@ def bench_mpc(
     table = Table(title=f"MPC closed loop, {ticks} ticks (µs around the Python call); load "
                   f"{load_start:.1f} → {load['load_average_at_end']:.1f} on {os.cpu_count()} "
                   "CPUs")
-    for col in ("N", "QP", "min", "median", "p99", "max", f"median/{names[0]}",
-                f"p99/{names[0]}", "RMS err mrad", "fails", "max subopt", "IPOPT median"):
+    columns = ["N", "QP", "min", "median", "p99", "max", f"median/{names[0]}",
+               f"p99/{names[0]}", "RMS err mrad", "fails", "max subopt", "IPOPT median"]
+    if phases:
+        columns[6:6] = ["feedback median", "feedback p99"]
+    for col in columns:
         table.add_column(col, justify="right")
     for r in results:
         s, b = r["solve_us"], base[r["intervals"]]["solve_us"]
-        table.add_row(str(r["intervals"]), r["qp_solver"], f"{s['min']:.1f}",
-                      f"{s['median']:.1f}", f"{s['p99']:.1f}", f"{s['max']:.0f}",
-                      f"{s['median'] / b['median']:.2f}", f"{s['p99'] / b['p99']:.2f}",
-                      f"{r['rms_tracking_error_rad'] * 1e3:.2f}", str(r["failures"]),
-                      f"{r['suboptimality_max']:.1e}", f"{r['ipopt_us']['median']:.0f}")
+        row = [str(r["intervals"]), r["qp_solver"], f"{s['min']:.1f}",
+               f"{s['median']:.1f}", f"{s['p99']:.1f}", f"{s['max']:.0f}",
+               f"{s['median'] / b['median']:.2f}", f"{s['p99'] / b['p99']:.2f}",
+               f"{r['rms_tracking_error_rad'] * 1e3:.2f}", str(r["failures"]),
+               f"{r['suboptimality_max']:.1e}", f"{r['ipopt_us']['median']:.0f}"]
+        if phases:
+            f = r["feedback_us"]
+            row[6:6] = [f"{f['median']:.1f}", f"{f['p99']:.1f}"]
+        table.add_row(*row)
     from rich.console import Console
     Console().print(table)
 

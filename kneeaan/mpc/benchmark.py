@@ -10,6 +10,10 @@ off during the loop, as in the controller process (DESIGN §4: no garbage collec
 steady state). At evenly spaced ticks the instance and the MPC's plan are recorded; after
 the loop (so that IPOPT does not disturb the timed ticks' caches) each is solved to
 convergence with IPOPT: the relative sub-optimality of the MPC's plan and IPOPT's own solve time.
+
+With ``phases=True`` a tick is run as the control law runs it: ``MpcSolver.prepare`` (the
+part of the step before the measurement), ``solve(prepared=True)`` (the feedback, the
+tick's latency) and ``result`` (the outputs), each timed; the step's time is their sum.
 """
 
 from __future__ import annotations
@@ -64,17 +68,21 @@ class ClosedLoopBenchmark(NamedTuple):
     gc_disabled: bool
     suboptimality: np.ndarray
     ipopt_us: np.ndarray
+    #: with ``phases``: the time of ``solve`` alone, the feedback (µs; else empty)
+    feedback_us: np.ndarray
 
     def summary(self) -> dict:
         """Plain dict of the headline numbers (for ``--json`` and the printed table)."""
         def stats(us):
             return {"min": float(np.min(us)), "median": float(np.median(us)),
                     "p99": float(np.percentile(us, 99)), "max": float(np.max(us))}
+        phases = {"feedback_us": stats(self.feedback_us)} if self.feedback_us.size else {}
         return {
             "qp_solver": self.qp_solver,
             "intervals": self.intervals,
             "ticks": self.ticks,
             "solve_us": stats(self.solve_us),
+            **phases,
             "rms_tracking_error_rad": self.rms_error_rad,
             "max_abs_tau_nm": self.max_abs_tau_nm,
             "theta_range_rad": list(self.theta_range_rad),
@@ -94,8 +102,8 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
                     progress: Callable[[int], None] | None = None,
                     disable_gc: bool = True,
                     on_phase: Callable[[str], None] | None = None,
-                    on_compile: Callable[[float], None] | None = None
-                    ) -> ClosedLoopBenchmark:
+                    on_compile: Callable[[float], None] | None = None,
+                    phases: bool = False) -> ClosedLoopBenchmark:
     """Run the paper's sinusoid under the MPC for ``ticks`` ticks (m = 1, no human).
 
     Parameters
@@ -117,6 +125,9 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
     disable_gc : bool
         Run the loop with the garbage collector off (collected once before), as the
         controller process does; it is restored afterwards.
+    phases : bool
+        Run each tick as prepare, feedback and result (the control law's order; see the
+        module docstring), timing the feedback apart.
     """
     phase = on_phase if on_phase is not None else (lambda name: None)
     phase("build")
@@ -131,6 +142,7 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
     velocity = VelocityFilter(velocity_cutoff_hz, 1.0 / tick, float(x[0]))
     theta_meas, theta_dot_meas = float(x[0]), 0.0
     solve_us = np.empty(ticks)
+    feedback_us = np.empty(ticks if phases else 0)
     errors = np.empty(ticks)
     thetas = np.empty(ticks)
     theta_dots = np.empty(ticks)
@@ -156,8 +168,16 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
             theta_ref = reference.theta(t + offsets)
             theta_ref_in[:] = theta_ref
             t0 = perf()
-            result = solver.step(theta_meas, theta_dot_meas, theta_ref_in, tau_h_in,
-                                 mode_weight_in)
+            if phases:
+                solver.prepare()
+                t1 = perf()
+                solver.solve(theta_meas, theta_dot_meas, theta_ref_in, tau_h_in,
+                             mode_weight_in, prepared=True)
+                feedback_us[i] = (perf() - t1) * 1e-3
+                result = solver.result()
+            else:
+                result = solver.step(theta_meas, theta_dot_meas, theta_ref_in, tau_h_in,
+                                     mode_weight_in)
             solve_us[i] = (perf() - t0) * 1e-3
             if not result.ok:
                 failures += 1
@@ -189,4 +209,4 @@ def run_closed_loop(settings: MpcSettings, params: KneeParams = PAPER_S1_COMBINE
         float(np.max(np.abs(taus))),
         (float(thetas.min()), float(thetas.max())),
         (float(theta_dots.min()), float(theta_dots.max())), failures, solver.soft_solves,
-        disable_gc, np.array(subopt), np.array(ipopt_us))
+        disable_gc, np.array(subopt), np.array(ipopt_us), feedback_us)
