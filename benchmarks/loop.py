@@ -8,7 +8,8 @@ supervisor, then reads the log and prints:
 - compute time of the tick: wake-up → commands and heartbeat → joint reading → law.control →
   torque command (the EMG half of the cycle, the record and the ground truth follow the
   command), p50/p99/p99.9/max;
-- the MPC's own solve time; records dropped; deadlines skipped; the machine's load.
+- the MPC's own solve time (with daqp, the step's feedback phase: its preparation runs
+  after the command, docs/mpc.md); records dropped; deadlines skipped; the machine's load.
 
 ``--busy`` runs a second process spinning on a CPU during the session. ``--solvers
 qrqp,daqp`` (the default) runs one session per MPC QP solver (``MpcSettings.qp_solver``)
