@@ -304,3 +304,17 @@ def test_prepare_is_a_no_op_for_the_sparse_qp(mpc_solver):
         assert solver._prepared is None
         solver.solve(*inst, prepared=True)  # the whole step (qrqp may fail on one: no matter)
         assert solver._unfinished is None and solver.last_solve_time_s > 0
+
+
+def test_the_phases_refuse_to_run_out_of_order(mpc_solver):
+    """The C entry points guard their own order: a preparation serves one feedback, a
+    successful feedback one finish (``complete``); out of order they return 1."""
+    solver = mpc_solver(MpcSettings(intervals=N, qp_solver="daqp"), S1)
+    inst = random_instance(np.random.default_rng(5), solver.settings)
+    solver.step(*inst)  # a whole step: the three phases in a row
+    source = solver._current
+    prepare, feedback, complete = solver._phases[source]
+    assert feedback() == 1 and complete() == 1  # nothing prepared, nothing fed back
+    assert prepare() == 0 and feedback() == 0
+    assert feedback() == 1  # the preparation is used up
+    assert complete() == 0 and complete() == 1

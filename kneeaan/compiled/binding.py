@@ -118,7 +118,7 @@ class CompiledFunction:
 
         ``entry`` names another entry point of the same function, ``<name>_<entry>``,
         with the same signature, called on this function's memory slot and work vectors
-        (the condensed MPC step's ``prepare``, ``feedback`` and ``finish``).
+        (the condensed MPC step's ``prepare``, ``feedback`` and ``complete``).
         """
         arg = self.pointer_array(inputs, outputs=False)
         res = self.pointer_array(outputs, outputs=True)

@@ -58,8 +58,9 @@ typedef struct {
     casadi_real m[KN_NR], y[KN_NR], K[2 * KN_N], Acl[4 * KN_N], inv_d[KN_N], Bd[2 * KN_N];
     /* Rinv's rows before DAQP's normalisation (packed as its Rinv), for v = Rinvᵀ f */
     casadi_real rinv_raw[KN_N * (KN_N + 1) / 2];
-    /* kn_prepare's outcome (0: prepared) and the sum of kn_finish's inputs it made */
-    int prepared_rc;
+    /* kn_prepare's outcome (0: prepared, for one kn_feedback), whether kn_feedback
+     * succeeded since (for one kn_finish), and the sum of kn_finish's inputs it made */
+    int prepared_rc, fed_back;
     casadi_real prepared_probe;
     /* the QP for DAQP, inputs in reverse order (DAQP variable i is u_{N-1-i}): the input
      * bounds, then the state rows in `rows` (in that order), the first n_ldp of them
@@ -95,6 +96,7 @@ static void kn_setup(kn_slot* s) {
         free(A);
         return;
     }
+    s->prepared_rc = 1;  /* nothing prepared yet */
     daqp_default_settings(&s->settings);
     s->settings.primal_tol = KN_PRIMAL_TOL;
     s->settings.iter_limit = KN_ITER_LIMIT;
@@ -408,6 +410,8 @@ static int kn_feedback(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     casadi_real v, a0, a1, t0, probe, dual;
 
     if (s->prepared_rc) return 1;
+    s->prepared_rc = 1;  /* one feedback per preparation: it changes the working set */
+    s->fed_back = 0;
     /* the measured state's step, fixed: as the linearisation's bounds would give it */
     s->lb[KN_X(0)] = s->ub[KN_X(0)] = p_in[0] - w_in[KN_W_X0];
     s->lb[KN_X(0) + 1] = s->ub[KN_X(0) + 1] = p_in[1] - w_in[KN_W_X0 + 1];
@@ -480,6 +484,7 @@ static int kn_feedback(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     info[KN_INFO_DUAL_RATIO] = dual / p_in[KN_P_RHO];
     res[0][KN_W_U0] = fmin(fmax(w_in[KN_W_U0] + s->step[KN_U(0)], p_in[KN_P_TAU_MIN]),
                            p_in[KN_P_TAU_MAX]);
+    s->fed_back = 1;
     return 0;
 }
 
@@ -493,6 +498,8 @@ static int kn_finish(kn_slot* s, const casadi_real** arg, casadi_real** res) {
     int i, k, q, r, col;
     casadi_real a0, a1;
 
+    if (!s->fed_back) return 1;  /* no solution to finish */
+    s->fed_back = 0;
     /* bound multipliers; the stationarity residual H Δw + ∇f + λ without the rows */
     memset(s->lam_x, 0, sizeof(s->lam_x));
     for (k = 0; k < n; ++k) s->lam_x[KN_U(k)] = s->lam[KN_REV(k)];
@@ -546,8 +553,10 @@ CASADI_SYMBOL_EXPORT int KN_FN(const casadi_real** arg, casadi_real** res, casad
 
 /* The step in three calls on the same memory slot and buffers (kneeaan.mpc.solver: the
  * preparation after a tick's command, the feedback at the next reading, the finish after
- * its command). Between _prepare and _feedback only p[0], p[1] may change; _complete is
- * valid after a _feedback that returned 0. */
+ * its command). Between _prepare and _feedback only p[0], p[1] may change, and nothing
+ * between _feedback and _complete (the outputs' cost reads p). Each preparation serves
+ * one _feedback, and a _feedback that returned 0 one _complete: out of that order they
+ * return 1. */
 CASADI_SYMBOL_EXPORT int KN_CAT(KN_FN, _prepare)(const casadi_real** arg, casadi_real** res,
                                                 casadi_int* iw, casadi_real* w, int mem) {
     kn_slot* s = kn_slot_of(mem);

@@ -372,7 +372,9 @@ class MpcSolver:
         changed the horizon (``theta_ref``, ``tau_h_hat``, ``mode_weight``, written in
         place into :attr:`parameter_buffers`) since its last :meth:`prepare`. The step then
         runs only its feedback phase, if that preparation was made for this warm start
-        (the condensed QP, compiled). :meth:`result` packages this solve (plan, cost,
+        (the condensed QP, compiled); its outputs are then finished by :meth:`complete`,
+        and the caller must not change :attr:`parameter_buffers` before that (the plan's
+        cost is computed on them). :meth:`result` packages this solve (plan, cost,
         status) afterwards — the control law asks for it after the torque command — and
         stays valid until the next solve. :attr:`last_status` and
         :attr:`last_solve_time_s` are set at once.
@@ -487,8 +489,10 @@ class MpcSolver:
 
     def complete(self) -> None:
         """Finish a step that :meth:`solve` ran as its feedback only: the plan's outputs
-        (multipliers, projection, shift, cost). After the torque command; :meth:`result`,
-        :meth:`prepare` and the next :meth:`solve` call it first. A no-op otherwise."""
+        (multipliers, projection, shift, cost on the horizon in :attr:`parameter_buffers`,
+        which must still be the step's). After the torque command and before the horizon
+        is rewritten; :meth:`result`, :meth:`prepare` and the next :meth:`solve` call it
+        first. A no-op otherwise."""
         source = self._unfinished
         if source is None:
             return
