@@ -142,6 +142,12 @@ class _NoMpc:
         """The first move of the (empty) plan, N·m."""
         return 0.0
 
+    def prepare(self) -> None:
+        """Nothing to prepare."""
+
+    def complete(self) -> None:
+        """Nothing to finish."""
+
     def step(self, *args, **kwargs) -> MpcResult:
         """A result without cost."""
         return self._result
