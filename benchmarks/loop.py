@@ -47,7 +47,8 @@ def _stats_us(values: np.ndarray) -> dict:
 
 def run(duration_s: float, busy: bool, realtime: bool, mode: str = "aan",
         condition: str = "EA", spin_margin_s: float = 2e-4,
-        lsl_outlet: dict | None = None, qp_solver: str = "qrqp") -> dict:
+        lsl_outlet: dict | None = None, qp_solver: str = "qrqp",
+        prepare_margin_s: float = 2e-4) -> dict:
     from kneeaan.control.law import LawConfig
     from kneeaan.control.plan import SessionPlan
     from kneeaan.control.realtime import BackendSpec, LoopSettings
@@ -64,7 +65,7 @@ def run(duration_s: float, busy: bool, realtime: bool, mode: str = "aan",
                     hte=hte, safety={"solve_budget_s": 10.0}, mpc={"qp_solver": qp_solver})
     loop = LoopSettings(paced=True, realtime_priority=80 if realtime else 0,
                         cpu=-1 if realtime else None, burst_count=10**6,
-                        spin_margin_s=spin_margin_s,
+                        spin_margin_s=spin_margin_s, prepare_margin_s=prepare_margin_s,
                         burst_window_ticks=10**6)
     load_before = os.getloadavg()
     spinner = None
@@ -93,7 +94,7 @@ def run(duration_s: float, busy: bool, realtime: bool, mode: str = "aan",
     realtime_notes = [m for _, k, m in log.events if k == "realtime"]
     return {
         "mode": mode, "condition": condition, "qp_solver": qp_solver,
-        "spin_margin_s": spin_margin_s,
+        "spin_margin_s": spin_margin_s, "prepare_margin_s": prepare_margin_s,
         "duration_s": duration_s, "busy_process": busy, "ticks": int(lateness.size),
         "realtime": realtime_notes,
         "lateness": {**_stats_us(lateness),
@@ -113,7 +114,7 @@ def run(duration_s: float, busy: bool, realtime: bool, mode: str = "aan",
 def _print(res: dict) -> None:
     late, comp = res["lateness"], res["compute_time"]
     print(f"mode {res['mode']} {res['condition']}, QP {res['qp_solver']}, paced "
-          f"{res['duration_s']:g} s, "
+          f"{res['duration_s']:g} s, prepare margin {res['prepare_margin_s'] * 1e6:g} µs, "
           f"{res['ticks']} ticks, second busy process: {res['busy_process']}; "
           f"load avg before {res['load_avg_before'][0]:.2f}, after "
           f"{res['load_avg_after'][0]:.2f} ({res['cpus']} CPUs)")
@@ -145,6 +146,9 @@ def main() -> None:
     parser.add_argument("--condition", default="EA", help="R|EA|ER|FA|FR")
     parser.add_argument("--spin-margin", type=float, default=2e-4,
                         help="busy-wait before each deadline, s")
+    parser.add_argument("--prepare-margin", type=float, default=2e-4,
+                        help="the next tick's preparation runs this long before the spin, "
+                        "s (0: right after the command)")
     parser.add_argument("--solvers", default="qrqp,daqp",
                         help="MPC QP solvers to run one after the other (qrqp, daqp)")
     parser.add_argument("--json", action="store_true", help="print JSON")
@@ -152,7 +156,8 @@ def main() -> None:
     cases = (False, True) if args.both else (args.busy,)
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
     results = [run(args.duration, busy, not args.no_rt, args.mode, args.condition,
-                   args.spin_margin, qp_solver=solver) for busy in cases for solver in solvers]
+                   args.spin_margin, qp_solver=solver, prepare_margin_s=args.prepare_margin)
+               for busy in cases for solver in solvers]
     if args.json:
         print(json.dumps(results, indent=2))
     else:

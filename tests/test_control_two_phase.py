@@ -209,6 +209,40 @@ def _drive_counting(law: ControlLaw, condition: str, *, whole_steps: bool, skip_
     return records, feedback_only
 
 
+def _drive_prepared_late(law: ControlLaw, condition: str, ticks: int = TICKS):
+    """Two-phase ticks whose next-tick preparation runs apart, just before the next
+    reading (as the paced loop runs it), not inside ``complete_tick``."""
+    backend = SimBackend(SIM, SUBJECT, condition, seed=4)
+    backend.open()
+    records = np.zeros(ticks, RECORD_DTYPE)
+    record = np.zeros((), RECORD_DTYPE)
+    feedback_only = 0
+    for i in range(ticks):
+        law.prepare_next()  # before the first control: nothing to prepare yet
+        tau_e = law.control(backend.actuator.read(), record)
+        feedback_only += law._solver._unfinished is not None
+        backend.actuator.command_torque(tau_e)
+        law.prepare_next()  # a record still open: a no-op
+        law.complete_tick(backend.emg.read(), prepare=False)
+        records[i] = record
+        backend.advance(1.0 / law.cfg.rate_hz)
+    backend.close()
+    return records, feedback_only
+
+
+def test_the_next_tick_prepared_just_before_its_reading_is_the_same_tick():
+    """The paced loop runs ``prepare_next`` shortly before the deadline instead of in
+    ``complete_tick``: the records are the same bit for bit (halts and adaptation in ER)."""
+    cfg = truth_config(adaptation=True, r_th=0.3, p_s=0.2)
+    late, feedback_only = _drive_prepared_late(ControlLaw.from_config(cfg), "ER")
+    now, _ = _drive_counting(ControlLaw.from_config(cfg), "ER", whole_steps=False)
+    assert feedback_only > 0.9 * TICKS
+    for name in RECORD_DTYPE.names:
+        if name != "solve_time":  # wall-clock
+            assert late[name].tobytes() == now[name].tobytes(), name
+    assert ((late["flags"] & int(Flag.HALTED)) != 0).any()
+
+
 def test_the_mpc_step_prepared_after_the_command_is_the_whole_step_bit_for_bit():
     """The MPC step's preparation (linearisation, Riccati factors, the warm start's working
     set) runs after the command on the prepared horizon; the tick runs only the feedback

@@ -33,6 +33,23 @@ def test_stall_skips_missed_deadlines_instead_of_bursting():
     assert pacer.wait() < 2_000_000  # the next tick is on time again
 
 
+def test_work_before_the_deadline_runs_once_in_the_prepare_margin_then_the_tick_is_on_grid():
+    """The next tick's preparation, given to ``wait``, runs after the sleep, never earlier
+    than both margins before the deadline, and ``wait`` still returns at the deadline."""
+    pacer = Pacer(0.01, spin_margin_s=1e-3, prepare_margin_s=3e-3)
+    pacer.start()
+    for _ in range(5):
+        deadline = pacer.deadline_ns
+        calls = []
+        lateness = pacer.wait(lambda calls=calls: calls.append(time.monotonic_ns()))
+        assert len(calls) == 1
+        assert calls[0] >= deadline - 4_000_000  # the sleep never ends early
+        assert time.monotonic_ns() >= deadline and lateness >= 0
+    unpaced = Pacer(0.5, paced=False)
+    calls = []
+    assert unpaced.wait(lambda: calls.append(1)) == 0 and calls == [1]
+
+
 def test_unpaced_never_waits():
     pacer = Pacer(0.5, paced=False)
     pacer.start()

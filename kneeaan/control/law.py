@@ -679,7 +679,7 @@ class ControlLaw:
         self._pending_record = (out, views, row, int(flags), t, mpc_used)
         return tau_e
 
-    def complete_tick(self, emg: EmgChunk) -> None:
+    def complete_tick(self, emg: EmgChunk, *, prepare: bool = True) -> None:
         """After the torque command: write the tick's record and prepare the next tick's
         human-torque horizon from the EMG read now.
 
@@ -693,6 +693,10 @@ class ControlLaw:
         ----------
         emg : EmgChunk
             EMG samples that arrived since the previous tick.
+        prepare : bool
+            Then also run :meth:`prepare_next`. False leaves it to the caller: the
+            real-time loop runs it shortly before the next deadline, so that the next
+            tick finds its data in the caches.
         """
         pending = self._pending_record
         if pending is None:
@@ -727,8 +731,22 @@ class ControlLaw:
                         f"{n_raw} EMG samples in one tick; the record keeps the newest "
                         f"{MAX_EMG_PER_TICK} (the envelope used all)")
         self._prepare_intent(t, emg)
-        # the next tick's reference and m, off its critical path (one period ahead), and
-        # the MPC step's preparation on them: the next control runs its feedback only
+        if prepare:
+            self.prepare_next()
+
+    def prepare_next(self) -> None:
+        """The next tick's part that needs no joint reading, for a reading one control
+        period after this tick's: the reference and the FLA over the horizon (μA, μS, m)
+        and the MPC step's preparation on them (:meth:`MpcSolver.prepare`), so that the
+        next :meth:`control` runs only the MPC's feedback.
+
+        After :meth:`complete_tick` (which runs it unless told not to) and before the next
+        :meth:`control`; once per tick: a no-op when already prepared, before the first
+        :meth:`control`, or while a tick's record is still open.
+        """
+        if (self._prepared_dt is not None or self._pending_record is not None
+                or not self._started):
+            return
         self._advance_horizon(self._period_s)
         self._prepared_dt = self._period_s
         if self._uses_mpc and self._solver is not None:

@@ -2,14 +2,18 @@
 
 The loop's k-th tick is due at ``t0 + k·period`` on ``time.monotonic_ns``; the pacer sleeps
 until ``spin_margin`` before the deadline, then spins, so the sleep's wake-up jitter does not
-reach the tick. Deadlines never drift with compute time. When the loop has fallen more than
-one period behind (a stall), the missed deadlines are skipped rather than run back to back.
+reach the tick. Work given to ``wait`` (the next tick's preparation) runs ``prepare_margin``
+before that, after the sleep: close enough to the tick that its data is still in the
+caches when the tick starts. Deadlines never drift with compute time. When the loop has
+fallen more than one period behind (a stall), the missed deadlines are skipped rather than
+run back to back.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 
 
 class Pacer:
@@ -23,12 +27,16 @@ class Pacer:
         False: never wait (unpaced ``--fast`` mode); lateness is then 0.
     spin_margin_s : float
         Busy-wait this long before each deadline instead of sleeping, s.
+    prepare_margin_s : float
+        Wake this long before the spin when ``wait`` is given work to run first, s.
     """
 
-    def __init__(self, period_s: float, *, paced: bool = True, spin_margin_s: float = 2e-4):
+    def __init__(self, period_s: float, *, paced: bool = True, spin_margin_s: float = 2e-4,
+                 prepare_margin_s: float = 0.0):
         self.period_ns = round(period_s * 1e9)
         self.paced = paced
         self.spin_margin_ns = round(spin_margin_s * 1e9)
+        self.prepare_margin_ns = round(prepare_margin_s * 1e9)
         self.deadline_ns = 0
         self.skipped = 0  # deadlines skipped after stalls
 
@@ -37,19 +45,27 @@ class Pacer:
         self.deadline_ns = time.monotonic_ns() + self.period_ns
         self.skipped = 0
 
-    def wait(self) -> int:
+    def wait(self, before: Callable[[], object] | None = None) -> int:
         """Wait for the current deadline and return the lateness of this tick, ns (≥ 0).
 
-        The deadline then advances by one period (skipping any already missed by more
-        than a period).
+        ``before``, if given, runs once first: after sleeping until ``prepare_margin +
+        spin_margin`` before the deadline (at once when unpaced), and the pacer spins
+        from its end to the deadline. The deadline then advances by one period (skipping
+        any already missed by more than a period).
         """
         deadline = self.deadline_ns
         if not self.paced:
+            if before is not None:
+                before()
             return 0
-        now = time.monotonic_ns()
-        remaining = deadline - now - self.spin_margin_ns
+        margin = self.spin_margin_ns
+        if before is not None:
+            margin += self.prepare_margin_ns
+        remaining = deadline - time.monotonic_ns() - margin
         if remaining > 0:
             time.sleep(remaining * 1e-9)
+        if before is not None:
+            before()
         now = time.monotonic_ns()
         while now < deadline:
             now = time.monotonic_ns()

@@ -56,6 +56,11 @@ class LoopSettings(FrozenModel):
         True: real time on absolute deadlines; False: unpaced (``--fast``, simulator only).
     spin_margin_s : float
         Busy-wait this long before each deadline instead of sleeping, s.
+    prepare_margin_s : float
+        Paced, the next tick's preparation (``ControlLaw.prepare_next``: reference, FLA,
+        the MPC step's linearisation and factors) runs this long before the spin, then the
+        loop spins to the deadline, s. 0, or when the two margins reach the period: right
+        after the command.
     realtime_priority : int
         SCHED_FIFO priority asked for in paced mode (0 = do not ask).
     cpu : int or None
@@ -84,6 +89,7 @@ class LoopSettings(FrozenModel):
     rate_hz: float = Field(500.0, gt=0, le=5000)
     paced: bool = True
     spin_margin_s: float = Field(2e-4, ge=0, le=0.01)
+    prepare_margin_s: float = Field(2e-4, ge=0, le=0.01)
     realtime_priority: int = Field(80, ge=0, le=99)
     cpu: int | None = -1
     heartbeat_timeout_s: float = Field(0.5, gt=0)
@@ -455,7 +461,8 @@ class RealtimeLoop:
         self.channel = channel
         self.period_s = 1.0 / self.settings.rate_hz
         self.pacer = Pacer(self.period_s, paced=self.settings.paced,
-                           spin_margin_s=self.settings.spin_margin_s)
+                           spin_margin_s=self.settings.spin_margin_s,
+                           prepare_margin_s=self.settings.prepare_margin_s)
         self.stop_reason: str | None = None
         self.end_reason = ""
         self._terminate = False  # set from a signal handler
@@ -576,10 +583,15 @@ class RealtimeLoop:
         # MPC solve) may take long on a loaded machine and is not a lost controller
         status["controller_beat_ns"] = time.monotonic_ns()
         channel.set("state", int(State.RUNNING))
+        # paced: the next tick's preparation runs shortly before its deadline (warm in the
+        # caches when the tick starts), else right after the command
+        ahead = (paced and settings.prepare_margin_s > 0
+                 and settings.spin_margin_s + settings.prepare_margin_s < self.period_s)
+        prepare_next = law.prepare_next if ahead else None
         self.pacer.start()
         try:
             while True:
-                lateness_ns = self.pacer.wait()
+                lateness_ns = self.pacer.wait(prepare_next)
                 start_ns = time.monotonic_ns()
                 if len(commands):
                     self._handle_commands(t_s)
@@ -623,7 +635,7 @@ class RealtimeLoop:
                 # for the next tick (read, checks, envelope, HTE horizon), the record and
                 # the simulator's ground truth
                 end_ns = time.monotonic_ns()
-                law.complete_tick(emg_source.read())
+                law.complete_tick(emg_source.read(), prepare=not ahead)
                 backend.show_reference(float(record["theta_ref"]),
                                        float(record["theta_dot_ref"]))
                 truth = backend.ground_truth()
