@@ -407,7 +407,8 @@ class ControlLaw:
 
         Resets the filter, the supervisor, the solver's warm start and the reference clock.
         """
-        self.complete_tick(self._no_emg)  # a record left open by a previous run
+        # a record left open by a previous run; nothing prepared: the session starts over
+        self.complete_tick(self._no_emg, prepare=False)
         self._drop_prepared_horizon()
         t = feedback.t_s
         tau0 = feedback.tau_e_measured if math.isfinite(feedback.tau_e_measured) else 0.0
