@@ -15,11 +15,13 @@ worker processes so that every shared-memory block and semaphore is released.
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import json
 import os
 import shutil
 import signal
+import sys
 import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -138,17 +140,52 @@ def _write_atomic(path: Path, text: str) -> None:
 # ------------------------------------------------------------------ interruption
 
 
+#: Delay before a stop that Python swallowed in a finaliser is delivered again, s.
+REDELIVER_S = 0.01
+
+
+class WorkerStopped(SystemExit):
+    """Raised in a local worker by the SIGTERM of the main process stopping the study."""
+
+
 def _exit_on_sigterm(signum, frame) -> None:  # pragma: no cover - runs in workers
-    raise SystemExit(128 + signum)
+    raise WorkerStopped(128 + signum)
 
 
-def worker_initializer() -> None:  # pragma: no cover - runs in the worker processes
+def redeliver_swallowed_stop(unraisable) -> None:
+    """``sys.unraisablehook`` of a study's processes while they run it.
+
+    A signal handler's exception is raised wherever the main thread happens to be. Inside
+    a finaliser (a ``__del__`` run by the garbage collector, such as ``SharedMemory``'s)
+    Python cannot propagate it: it prints "Exception ignored in ..." with a traceback and
+    goes on, so a worker would run its session on until it is killed (leaking the
+    session's shared memory) and the main process would not stop the study. A stop
+    swallowed that way (:class:`WorkerStopped`, ``KeyboardInterrupt``) is delivered again
+    as its signal :data:`REDELIVER_S` later instead, outside the finaliser, and nothing is
+    printed. Anything else goes to the default hook.
+    """
+    exc = unraisable.exc_value
+    if isinstance(exc, WorkerStopped | TerminatedInterrupt):
+        signum = signal.SIGTERM
+    elif isinstance(exc, KeyboardInterrupt):
+        signum = signal.SIGINT
+    else:
+        sys.__unraisablehook__(unraisable)
+        return
+    timer = threading.Timer(REDELIVER_S, _thread.interrupt_main, (signum,))
+    timer.daemon = True
+    timer.start()
+
+
+def worker_initializer() -> None:
     """Signals of a local worker: Ctrl-C (sent to the whole process group) is the main
     process's to handle; SIGTERM, which the main process sends when it stops the study,
-    raises ``SystemExit`` so that the running session's ``finally`` blocks close its log
-    and unlink its shared memory."""
+    raises :class:`WorkerStopped` (even when it lands in a finaliser:
+    :func:`redeliver_swallowed_stop`) so that the running session's ``finally`` blocks
+    close its log and unlink its shared memory."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    sys.unraisablehook = redeliver_swallowed_stop
 
 
 def stop_workers(processes: Sequence) -> None:
@@ -164,19 +201,26 @@ def stop_workers(processes: Sequence) -> None:
             process.join()
 
 
+class TerminatedInterrupt(KeyboardInterrupt):
+    """SIGTERM to the main process while it runs a study: a stop like Ctrl-C."""
+
+
 def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
+    raise TerminatedInterrupt(f"signal {signum}")
 
 
 @contextlib.contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
     """While the block runs, SIGTERM (``timeout``, a batch system) stops the study like
-    Ctrl-C: as ``KeyboardInterrupt`` in the main thread. Elsewhere a no-op."""
+    Ctrl-C: as ``KeyboardInterrupt`` in the main thread, and either stop still arrives when
+    it lands in a finaliser (:func:`redeliver_swallowed_stop`). Elsewhere a no-op."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    previous_hook, sys.unraisablehook = sys.unraisablehook, redeliver_swallowed_stop
     try:
         yield
     finally:
+        sys.unraisablehook = previous_hook
         signal.signal(signal.SIGTERM, previous)
