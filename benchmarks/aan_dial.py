@@ -13,7 +13,7 @@ Usage::
         [--conditions EA,FA] [--sweep p_a|p_s] [--values 0,0.25,0.5,0.75,1]
         [--seeds 1,2,3,4] [--duration 12] [--skip 4] [--workers 2] [--json]
         [--tracking-decades D] [--torque-reference zero|gravity|need] [--no-human-torque]
-        [--human-torque-exponent K]
+        [--human-torque-exponent K] [--w-theta W] [--w-tau W]
 
 ``--draw N`` adds N subjects drawn around ``--subjects`` as ``kneeaan study --draw`` does
 (``--draw-seed``).
@@ -24,8 +24,8 @@ of leg and exoskeleton only), in the other phase it tracks the reference (PD + g
 compensation); printed over the assisted phases of ``--duration`` s from ``--skip`` s:
 median θ − θr (mean and range over the seeds), max |θ̇| and the range of θ.
 
-The last three override the preset (the candidates of docs/control.md, "The compliance
-dial").
+The options from ``--tracking-decades`` on override the preset or the MPC's weights (the
+candidates of docs/control.md, "The compliance dial").
 """
 
 from __future__ import annotations
@@ -93,6 +93,8 @@ def main() -> None:
                         help="human_torque_tracking_exponent k (φ(m)^k·τ̂h in the MPC)")
     parser.add_argument("--no-human-torque", action="store_true",
                         help="human_torque_in_model = false (τ̂h for the FLA only)")
+    parser.add_argument("--w-theta", type=float, default=None, help="MPC tracking weight, 1/rad²")
+    parser.add_argument("--w-tau", type=float, default=None, help="MPC torque weight, 1/(N·m)²")
     parser.add_argument("--draw", type=int, default=0,
                         help="add N subjects drawn around --subjects (kneeaan study --draw)")
     parser.add_argument("--draw-seed", type=int, default=1)
@@ -113,6 +115,10 @@ def main() -> None:
         fields["human_torque_tracking_exponent"] = args.human_torque_exponent
     if args.no_human_torque:
         fields["human_torque_in_model"] = False
+    weights = {name: value for name, value in (("w_theta", args.w_theta), ("w_tau", args.w_tau))
+               if value is not None}
+    if weights:
+        fields["mpc"] = weights
     values = [float(v) for v in args.values.split(",")]
     jobs = [(preset, subject, cond, args.sweep, value, seed, args.duration, args.skip, fields)
             for preset in args.presets.split(",") for subject in subjects
