@@ -6,6 +6,8 @@ runs once for the module with shortened trials; the other tests re-analyse its l
 """
 
 import json
+import os
+import re
 import shutil
 import subprocess
 import sys
@@ -25,10 +27,13 @@ from kneeaan.trajectory import SinusoidReference
 from kneeaan.workflows.calibration import (
     CalibrationRun,
     CalibrationSettings,
+    StepResult,
     analyse_limb,
     calibrate_hte,
     calibrate_limb,
+    describe_result,
     identification_plan,
+    result_rows,
 )
 
 pytestmark = pytest.mark.slow
@@ -311,3 +316,49 @@ def test_report_redraws_the_fits_from_the_calibration_logs(live):
         cal["provenance"]["logs"] = ["/nonexistent.h5"]
     section = calibration_section(profile, device)
     assert section.figures == [] and len(section.notes) == 3
+
+
+def test_result_rows_give_every_value_its_unit():
+    limb = StepResult(step="limb", values={"inertia": 0.43152, "damping": 0.16762,
+                                           "gravity_torque": 14.257,
+                                           "combined": {"inertia": 0.4693, "damping": 0.1881}},
+                      fit={"rmse_nm": 0.0071, "condition_number": 1.258, "nrmse": None},
+                      issues=(), logs=())
+    assert result_rows(limb) == [
+        ("inertia", "0.43152 kg·m²"), ("damping", "0.16762 N·m·s/rad"),
+        ("gravity_torque", "14.257 N·m"),
+        ("combined", "inertia=0.4693 kg·m², damping=0.1881 N·m·s/rad"),
+        ("rmse_nm", "0.0071 N·m"), ("condition_number", "1.258")]
+    hte = StepResult(step="hte", values={"b0": -0.47, "a1": 221.33, "a2": -81.2, "lead_s": -0.064},
+                     fit={"cv_rmse_nm": 6.331, "accuracy": 0.9287}, issues=(), logs=())
+    assert describe_result(hte).splitlines() == [
+        "calibrate hte:", "  b0 = -0.47 N·m", "  a1 = 221.33 N·m/mV", "  a2 = -81.2 N·m/mV",
+        "  lead_s = -0.064 s", "  accuracy = 0.9287", "  cv_rmse_nm = 6.331 N·m"]
+    rom = StepResult(step="rom", values={"rom_deg": [8.0, 75.5], "margin_deg": 3.0}, fit={},
+                     issues=(), logs=())
+    assert result_rows(rom) == [("rom_deg", "8°–75.5°"), ("margin_deg", "3°")]
+
+
+@pytest.mark.parametrize(("step", "row"), [("exo", r"inertia +0\.0\d+ kg·m²"),
+                                           ("hte", r"a1 +\d+(\.\d+)? N·m/mV")])
+def test_the_calibration_table_shows_the_units(live, step, row):
+    """What the therapist reads after ``kneeaan calibrate STEP`` (stderr, no --json)."""
+    home, out, _ = live
+    args = ["calibrate", step] + ([] if step == "exo" else ["--subject", SUBJECT,
+                                                            "--repetitions", str(REPETITIONS)])
+    proc = kneeaan(home, *args, "--from-log", *out["steps"][step]["logs"])
+    assert proc.returncode == 0, proc.stderr
+    assert re.search(row, proc.stderr), proc.stderr
+
+
+def test_a_long_profile_path_stays_on_one_line(live):
+    """Rich wraps text at the console's width (80 columns without a terminal); a path split
+    over two lines cannot be copied. The path lines are soft-wrapped (the terminal wraps)."""
+    home, out, _ = live
+    env = {**os.environ, "COLUMNS": "40"}
+    proc = subprocess.run([sys.executable, "-m", "kneeaan", "--home", str(home), "calibrate",
+                           "exo", "--from-log", *out["steps"]["exo"]["logs"]],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert f"profile: {out['steps']['exo']['profile_path']}" in proc.stderr.splitlines(), (
+        proc.stderr)

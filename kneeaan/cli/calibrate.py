@@ -151,18 +151,13 @@ def _step(step: str, run, subject: str | None, logs: list[Path] | None,
 
 
 def _show(result) -> None:
+    from kneeaan.workflows.calibration import result_rows
+
     table = Table(title=f"calibrate {result.step}", show_header=False, box=None)
     table.add_column(style="bold", justify="right")
     table.add_column()
-    for name, value in result.values.items():
-        if isinstance(value, dict):
-            value = ", ".join(f"{k}={v:.4g}" for k, v in value.items())
-        elif isinstance(value, float):
-            value = f"{value:.5g}"
-        table.add_row(name, str(value))
-    for name in ("rmse_nm", "condition_number", "nrmse", "accuracy", "cv_rmse_nm"):
-        if result.fit.get(name) is not None:
-            table.add_row(name, f"{result.fit[name]:.4g}")
+    for name, text in result_rows(result):
+        table.add_row(name, text)
     for label, rms in result.fit.get("rmse_by_frequency_nm", {}).items():
         table.add_row(f"residual {label}", f"{rms:.4g} N·m")
     stderr_console.print(table)
@@ -170,7 +165,7 @@ def _show(result) -> None:
         stderr_console.print(f"[yellow]issue[/] ({issue['kind']}): {issue['message']}",
                              highlight=False)
     if result.profile_path is not None:
-        stderr_console.print(f"[bold]profile:[/] {result.profile_path}")
+        stderr_console.print(f"[bold]profile:[/] {result.profile_path}", soft_wrap=True)
 
 
 def _accept_prompt(json_out: bool):
@@ -280,7 +275,7 @@ def rom(
     elif result.profile_path is None:
         stderr_console.print("not saved: the profile keeps its range of motion")
     else:
-        stderr_console.print(f"[bold]profile:[/] {result.profile_path}")
+        stderr_console.print(f"[bold]profile:[/] {result.profile_path}", soft_wrap=True)
 
 
 _INSTRUCTIONS = {

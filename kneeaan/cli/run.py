@@ -182,7 +182,7 @@ def _print_summary(result) -> None:
                          f"{p['r_h']:.2f}")
         table.add_row(rec.label, rec.status, "\n".join(rec.logs), *cells)
     stderr_console.print(table)
-    stderr_console.print(f"[bold]manifest:[/] {result.manifest_path}")
+    stderr_console.print(f"[bold]manifest:[/] {result.manifest_path}", soft_wrap=True)
     print(result.manifest_path)
 
 
@@ -254,7 +254,7 @@ def run(
     else:
         _print_summary(result)
         if report_path is not None:
-            stderr_console.print(f"[bold]report:[/] {report_path}")
+            stderr_console.print(f"[bold]report:[/] {report_path}", soft_wrap=True)
             print(f"report: {report_path}")
 
 

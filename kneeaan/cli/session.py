@@ -135,7 +135,7 @@ def session(
         emit_json(payload)
     else:
         s = result.summary
-        stderr_console.print(f"[bold]log:[/] {result.log_path}")
+        stderr_console.print(f"[bold]log:[/] {result.log_path}", soft_wrap=True)
         stderr_console.print(f"ended: {result.end_reason}; {result.rows} rows; deadline "
                              f"misses {s['deadline_misses']}; faults {len(s['faults'])}")
         print(result.log_path)

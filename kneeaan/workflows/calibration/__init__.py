@@ -47,7 +47,7 @@ from kneeaan.workflows.calibration.identification import (
 )
 from kneeaan.workflows.calibration.limb import calibrate_limb
 from kneeaan.workflows.calibration.rom import RomSettings, analyse_rom, calibrate_rom
-from kneeaan.workflows.calibration.run import CalibrationRun, describe_result
+from kneeaan.workflows.calibration.run import CalibrationRun, describe_result, result_rows
 from kneeaan.workflows.calibration.settings import (
     BACKENDS,
     STEPS,
@@ -73,6 +73,6 @@ __all__ = [
     "StepResult", "analyse_rom", "calibrate_rom",
     "analyse_exo", "analyse_hte", "analyse_limb", "calibrate_exo", "calibrate_hte",
     "calibrate_limb", "check_log_origin", "describe_result", "envelope_effort_mv",
-    "hte_fit_data", "hte_plan", "identification_plan", "origin_extra", "read_trials",
+    "hte_fit_data", "hte_plan", "identification_plan", "origin_extra", "read_trials", "result_rows",
     "select_hte_trials", "select_identification_trials", "trials_from_log",
 ]

@@ -39,18 +39,49 @@ def _accept_all(_result: StepResult) -> bool:
     return True
 
 
+#: Units of the values and fit statistics a step shows (the names of ``StepResult``).
+RESULT_UNITS = {"inertia": "kg·m²", "damping": "N·m·s/rad", "gravity_torque": "N·m",
+                "b0": "N·m", "a1": "N·m/mV", "a2": "N·m/mV", "lead_s": "s",
+                "rmse_nm": "N·m", "cv_rmse_nm": "N·m", "margin_deg": "°"}
+
+#: The fit statistics a step shows, in this order, when it has them.
+SHOWN_FIT = ("rmse_nm", "condition_number", "nrmse", "accuracy", "cv_rmse_nm")
+
+
+def _with_unit(name: str, value: Any, digits: int) -> str:
+    """``value`` as text with its unit (a two-element ``*_deg`` value as a range)."""
+    if isinstance(value, list | tuple) and len(value) == 2 and name.endswith("_deg"):
+        return f"{value[0]:g}°–{value[1]:g}°"
+    number = isinstance(value, float | int) and not isinstance(value, bool)
+    text = f"{value:.{digits}g}" if number else str(value)
+    unit = RESULT_UNITS.get(name)
+    if unit is None:
+        return text
+    return f"{text}{unit}" if unit == "°" else f"{text} {unit}"
+
+
+def result_rows(result: StepResult) -> list[tuple[str, str]]:
+    """The values and fit statistics of a step as (name, value with its unit) rows.
+
+    A dictionary value (the limb step's ``combined`` and ``exoskeleton`` parameters) is one
+    row of ``name=value unit`` pairs; a two-element ``*_deg`` value is a range.
+    """
+    rows = []
+    for name, value in result.values.items():
+        if isinstance(value, dict):
+            text = ", ".join(f"{k}={_with_unit(k, v, 4)}" for k, v in value.items())
+        else:
+            text = _with_unit(name, value, 5)
+        rows.append((name, text))
+    rows.extend((name, _with_unit(name, result.fit[name], 4)) for name in SHOWN_FIT
+                if result.fit.get(name) is not None)
+    return rows
+
+
 def describe_result(result: StepResult) -> str:
     """The values, fit statistics and issues of a step, as lines of plain text."""
     lines = [f"calibrate {result.step}:"]
-    for name, value in result.values.items():
-        if isinstance(value, dict):
-            value = ", ".join(f"{k}={v:.4g}" for k, v in value.items())
-        elif isinstance(value, float):
-            value = f"{value:.5g}"
-        lines.append(f"  {name} = {value}")
-    for name in ("rmse_nm", "condition_number", "nrmse", "accuracy", "cv_rmse_nm"):
-        if result.fit.get(name) is not None:
-            lines.append(f"  {name} = {result.fit[name]:.4g}")
+    lines.extend(f"  {name} = {text}" for name, text in result_rows(result))
     lines.extend(f"  issue ({i['kind']}): {i['message']}" for i in result.issues)
     return "\n".join(lines)
 
