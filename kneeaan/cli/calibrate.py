@@ -15,7 +15,14 @@ import typer
 from rich.prompt import Confirm, Prompt
 from rich.table import Table
 
-from kneeaan.cli.common import app_state, choice_option, emit_json, examples, stderr_console
+from kneeaan.cli.common import (
+    app_state,
+    choice_option,
+    emit_json,
+    examples,
+    show_path,
+    stderr_console,
+)
 from kneeaan.config import validate
 from kneeaan.errors import ConfigError, KneeaanError
 
@@ -165,7 +172,7 @@ def _show(result) -> None:
         stderr_console.print(f"[yellow]issue[/] ({issue['kind']}): {issue['message']}",
                              highlight=False)
     if result.profile_path is not None:
-        stderr_console.print(f"[bold]profile:[/] {result.profile_path}", soft_wrap=True)
+        show_path("profile", result.profile_path)
 
 
 def _accept_prompt(json_out: bool):
@@ -275,7 +282,7 @@ def rom(
     elif result.profile_path is None:
         stderr_console.print("not saved: the profile keeps its range of motion")
     else:
-        stderr_console.print(f"[bold]profile:[/] {result.profile_path}", soft_wrap=True)
+        show_path("profile", result.profile_path)
 
 
 _INSTRUCTIONS = {

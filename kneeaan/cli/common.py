@@ -15,6 +15,13 @@ from kneeaan.errors import ConfigError, allowed_values
 stderr_console = Console(stderr=True)
 
 
+def show_path(label: str, path: object) -> None:
+    """``label: path`` on stderr, soft-wrapped: rich would otherwise break a path longer
+    than the console (80 columns without a terminal) inside its name, and a path split over
+    two lines cannot be copied; the terminal wraps it instead."""
+    stderr_console.print(f"[bold]{label}:[/] {path}", soft_wrap=True)
+
+
 class _AppState:
     """Process-wide CLI state: the data root (set by the root callback) and whether the
     command has printed its JSON object (then an error prints no second one)."""

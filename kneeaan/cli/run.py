@@ -13,7 +13,14 @@ from rich.panel import Panel
 from rich.prompt import Confirm
 from rich.text import Text
 
-from kneeaan.cli.common import app_state, choice_option, emit_json, examples, stderr_console
+from kneeaan.cli.common import (
+    app_state,
+    choice_option,
+    emit_json,
+    examples,
+    show_path,
+    stderr_console,
+)
 
 EXAMPLES = examples(
     "kneeaan run protocols/quick-demo.toml --subject demo --virtual-subject paper-S1 --yes",
@@ -182,7 +189,7 @@ def _print_summary(result) -> None:
                          f"{p['r_h']:.2f}")
         table.add_row(rec.label, rec.status, "\n".join(rec.logs), *cells)
     stderr_console.print(table)
-    stderr_console.print(f"[bold]manifest:[/] {result.manifest_path}", soft_wrap=True)
+    show_path("manifest", result.manifest_path)
     print(result.manifest_path)
 
 
@@ -254,7 +261,7 @@ def run(
     else:
         _print_summary(result)
         if report_path is not None:
-            stderr_console.print(f"[bold]report:[/] {report_path}", soft_wrap=True)
+            show_path("report", report_path)
             print(f"report: {report_path}")
 
 

@@ -6,7 +6,14 @@ import sys
 
 import typer
 
-from kneeaan.cli.common import app_state, choice_option, emit_json, examples, stderr_console
+from kneeaan.cli.common import (
+    app_state,
+    choice_option,
+    emit_json,
+    examples,
+    show_path,
+    stderr_console,
+)
 from kneeaan.config import CONDITIONS, MAX_SESSION_S
 from kneeaan.control.modes import MODES
 from kneeaan.control.realtime import parse_sim_fault
@@ -135,7 +142,7 @@ def session(
         emit_json(payload)
     else:
         s = result.summary
-        stderr_console.print(f"[bold]log:[/] {result.log_path}", soft_wrap=True)
+        show_path("log", result.log_path)
         stderr_console.print(f"ended: {result.end_reason}; {result.rows} rows; deadline "
                              f"misses {s['deadline_misses']}; faults {len(s['faults'])}")
         print(result.log_path)
